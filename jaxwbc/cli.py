@@ -1,0 +1,67 @@
+"""The `jaxwbc` command line.
+
+Arguments are parsed before jax is imported, so that `jaxwbc.runtime.configure` can set
+the XLA flags (CPU fusion emitters off, forced host device count) while they still take
+effect; that is why jax and the subcommands' modules are imported inside the handlers.
+"""
+
+from __future__ import annotations
+
+import argparse
+import sys
+
+from jaxwbc import __version__, runtime
+
+
+def _check(args: argparse.Namespace) -> int:
+    import jax
+
+    jax.config.update("jax_enable_x64", True)
+    from jaxwbc import selfcheck
+
+    return 0 if selfcheck.run(n=args.configurations, seed=args.seed) else 1
+
+
+def build_parser() -> argparse.ArgumentParser:
+    parser = argparse.ArgumentParser(
+        prog="jaxwbc",
+        description="Passive whole-body control of a mobile manipulator carrying a load "
+        "with a person (MiR100 + UR10e), in JAX.",
+    )
+    parser.add_argument("--version", action="version", version=f"jaxwbc {__version__}")
+    parser.add_argument(
+        "--devices",
+        type=int,
+        default=None,
+        metavar="N",
+        help="number of XLA CPU devices to create (default: one; use the number of cores "
+        "to shard batches over all of them)",
+    )
+    commands = parser.add_subparsers(dest="command", metavar="COMMAND")
+    check = commands.add_parser(
+        "check",
+        help="check the installed kinematics against finite differences and MuJoCo",
+        description="Compare the augmented Jacobian with finite differences of the tool "
+        "pose, and forward kinematics and Jacobian columns with MuJoCo's C "
+        "implementation on the shipped model; exit 1 if any error is above tolerance.",
+    )
+    check.add_argument("--configurations", type=int, default=200, metavar="N")
+    check.add_argument("--seed", type=int, default=0)
+    check.set_defaults(handler=_check)
+    return parser
+
+
+def main(argv: list[str] | None = None) -> int:
+    parser = build_parser()
+    args = parser.parse_args(argv)
+    if args.command is None:
+        parser.print_help()
+        return 0
+    if args.devices is not None and args.devices < 1:
+        parser.error(f"--devices={args.devices}: must be >= 1")
+    runtime.configure(host_device_count=args.devices)
+    return args.handler(args)
+
+
+if __name__ == "__main__":
+    sys.exit(main())

@@ -1,0 +1,1 @@
+"""The controller: pure JAX, never imports mujoco (it is what gets exported)."""

@@ -1,0 +1,247 @@
+"""Whole-body kinematics: UR10e forward kinematics, the differential-drive base with its
+IO-SFL point, and the augmented Jacobian J_m = [H J_B, J_A] of the paper.
+
+Joint-space velocity ordering everywhere: qdot = (w_l, w_r, qd_1, ..., qd_6) — left and
+right wheel speeds (rad/s), then the six arm joint speeds (rad/s).
+
+Wheel convention (DESIGN.md): forward speed v = r (w_r + w_l) / 2 and yaw rate
+w = r (w_r - w_l) / L, yaw counter-clockwise positive. The paper's base Jacobian
+(eq. jac_diff_drive) has yaw row (r/L, -r/L), i.e. w = r (w_l - w_r) / L: with the
+paper's numbering the left wheel turns the base clockwise. Its IO-SFL Jacobian J_B is
+consistent with its own sign; ours is the same matrix with the wheel labels swapped,
+which is what a counter-clockwise yaw demands.
+
+Twists are (linear velocity of the tool point, angular velocity), both in the world
+frame, so that they pair with a wrench (force, torque about the tool point) measured
+in the world frame.
+
+All functions are pure JAX, shape-static, and work in float32 and float64.
+"""
+
+from __future__ import annotations
+
+import jax
+import jax.numpy as jnp
+
+from jaxwbc.control.robot import Robot
+
+# Below this smallest singular value (in the mixed units of J_m) the pseudo-inverse is
+# damped. It is also the bound: ||damped_pinv(J)||_2 <= 1 / PINV_THRESHOLD.
+PINV_THRESHOLD = 0.05
+
+
+def rot_z(angle: jax.Array) -> jax.Array:
+    """(3, 3) rotation by `angle` about z."""
+    c, s = jnp.cos(angle), jnp.sin(angle)
+    zero, one = jnp.zeros_like(c), jnp.ones_like(c)
+    return jnp.stack(
+        [jnp.stack([c, -s, zero]), jnp.stack([s, c, zero]), jnp.stack([zero, zero, one])]
+    )
+
+
+def skew(v: jax.Array) -> jax.Array:
+    """(3, 3) matrix [v]x with [v]x u = v x u."""
+    zero = jnp.zeros_like(v[0])
+    return jnp.stack(
+        [
+            jnp.stack([zero, -v[2], v[1]]),
+            jnp.stack([v[2], zero, -v[0]]),
+            jnp.stack([-v[1], v[0], zero]),
+        ]
+    )
+
+
+def _dh(theta: jax.Array, d: jax.Array, a: jax.Array, alpha: jax.Array) -> jax.Array:
+    """Standard DH link transform Rot_z(theta) Trans_z(d) Trans_x(a) Rot_x(alpha)."""
+    ct, st = jnp.cos(theta), jnp.sin(theta)
+    ca, sa = jnp.cos(alpha), jnp.sin(alpha)
+    zero, one = jnp.zeros_like(ct), jnp.ones_like(ct)
+    return jnp.stack(
+        [
+            jnp.stack([ct, -st * ca, st * sa, a * ct]),
+            jnp.stack([st, ct * ca, -ct * sa, a * st]),
+            jnp.stack([zero, sa, ca, d + zero]),
+            jnp.stack([zero, zero, zero, one]),
+        ]
+    )
+
+
+def arm_frames(robot: Robot, q_arm: jax.Array) -> jax.Array:
+    """(7, 4, 4) DH frames 0..6 of the arm in the arm base frame (frame 0 is identity)."""
+    links = jax.vmap(_dh)(q_arm, robot.dh_d, robot.dh_a, robot.dh_alpha)
+    frames = [jnp.eye(4, dtype=links.dtype)]
+    for link in links:
+        frames.append(frames[-1] @ link)
+    return jnp.stack(frames)
+
+
+def arm_fk(robot: Robot, q_arm: jax.Array) -> jax.Array:
+    """(4, 4) flange pose (DH frame 6) in the arm base frame, standard UR DH."""
+    return arm_frames(robot, q_arm)[-1]
+
+
+def arm_jacobian(robot: Robot, q_arm: jax.Array, p_flange_point: jax.Array) -> jax.Array:
+    """(6, 6) geometric arm Jacobian, in the arm base frame, of a point on the flange.
+
+    Rows: linear velocity of the point, then angular velocity of the flange. Column i is
+    (z_{i-1} x (p - o_{i-1}), z_{i-1}) for the revolute joint i about z_{i-1}.
+    """
+    frames = arm_frames(robot, q_arm)
+    flange = frames[-1]
+    p = flange[:3, :3] @ p_flange_point + flange[:3, 3]
+    axes = frames[:-1, :3, 2]
+    origins = frames[:-1, :3, 3]
+    linear = jnp.cross(axes, p[None, :] - origins)
+    return jnp.concatenate([linear.T, axes.T], axis=0)
+
+
+def base_rotation(base_pose: jax.Array) -> jax.Array:
+    """(3, 3) R_world_base for base_pose = (x, y, theta)."""
+    return rot_z(base_pose[2])
+
+
+def _arm_base_in_world(robot: Robot, base_pose: jax.Array) -> tuple[jax.Array, jax.Array]:
+    R_world_base = base_rotation(base_pose)
+    p_world_base = jnp.stack([base_pose[0], base_pose[1], jnp.zeros_like(base_pose[0])])
+    R_world_arm = R_world_base @ rot_z(robot.yaw_base_arm)
+    p_world_arm = p_world_base + R_world_base @ robot.p_base_arm
+    return p_world_arm, R_world_arm
+
+
+def tool_pose(robot: Robot, base_pose: jax.Array, q_arm: jax.Array) -> tuple[jax.Array, jax.Array]:
+    """Tool frame in the world: (p_world_tool (3,), R_world_tool (3, 3))."""
+    p_world_arm, R_world_arm = _arm_base_in_world(robot, base_pose)
+    flange = arm_fk(robot, q_arm)
+    p_arm_tool = flange[:3, :3] @ robot.p_flange_tool + flange[:3, 3]
+    R_arm_tool = flange[:3, :3] @ robot.R_flange_tool
+    return p_world_arm + R_world_arm @ p_arm_tool, R_world_arm @ R_arm_tool
+
+
+def io_sfl_point(robot: Robot, base_pose: jax.Array) -> jax.Array:
+    """(3,) world position of the IO-SFL point B, b ahead of the wheel axis, on the floor."""
+    theta = base_pose[2]
+    b = robot.io_sfl_offset
+    return jnp.stack(
+        [base_pose[0] + b * jnp.cos(theta), base_pose[1] + b * jnp.sin(theta), jnp.zeros_like(b)]
+    )
+
+
+def io_sfl_jacobian(robot: Robot, base_pose: jax.Array) -> jax.Array:
+    """(6, 2) J_B: wheel speeds (w_l, w_r) to the twist of the IO-SFL point B in the world.
+
+    v_B = v (cos theta, sin theta) + w b (-sin theta, cos theta), yaw rate w; rows 2-4
+    (z, roll, pitch) are zero for a planar base.
+    """
+    r, L, b = robot.wheel_radius, robot.wheel_separation, robot.io_sfl_offset
+    c, s = jnp.cos(base_pose[2]), jnp.sin(base_pose[2])
+    zero = jnp.zeros_like(c)
+    # d(v, w)/d(w_l, w_r) = [[r/2, r/2], [-r/L, r/L]]
+    vx_left, vx_right = r * c / 2 + b * r * s / L, r * c / 2 - b * r * s / L
+    vy_left, vy_right = r * s / 2 - b * r * c / L, r * s / 2 + b * r * c / L
+    return jnp.stack(
+        [
+            jnp.stack([vx_left, vx_right]),
+            jnp.stack([vy_left, vy_right]),
+            jnp.stack([zero, zero]),
+            jnp.stack([zero, zero]),
+            jnp.stack([zero, zero]),
+            jnp.stack([-r / L + zero, r / L + zero]),
+        ]
+    )
+
+
+def transport_map(p_world_from: jax.Array, p_world_to: jax.Array) -> jax.Array:
+    """(6, 6) H: planar twist of a point B on the base to the twist of a point E.
+
+    v_E = v_B + w_z e_z x (p_E - p_B). The offset p_E - p_B is in the world frame: the
+    paper writes H with the tool's coordinates in the frame of B, which is the same
+    only when the base heading is zero (the base frame and the world then coincide
+    in orientation). The rigid-body law needs the world-frame offset, and with it the
+    choice of b drops out of J_m qdot (the tests check both).
+    """
+    offset = p_world_to - p_world_from
+    H = jnp.zeros((6, 6), dtype=offset.dtype)
+    H = H.at[0, 0].set(1.0).at[1, 1].set(1.0).at[5, 5].set(1.0)
+    return H.at[0, 5].set(-offset[1]).at[1, 5].set(offset[0])
+
+
+def jacobian(robot: Robot, base_pose: jax.Array, q_arm: jax.Array) -> jax.Array:
+    """(6, 8) augmented Jacobian J_m = [H J_B, J_A] of the tool in the world.
+
+    Rows: tool-point linear velocity, then angular velocity, world frame. Columns:
+    (w_l, w_r, qd_1..qd_6). J_A is the arm's geometric Jacobian of the tool point
+    rotated into the world: because both rows are world-frame vectors about the tool
+    point, the paper's adjoint maps reduce to the rotation R_world_arm on each block.
+    """
+    _, R_world_arm = _arm_base_in_world(robot, base_pose)
+    J_arm = arm_jacobian(robot, q_arm, robot.p_flange_tool)
+    J_A = jnp.concatenate([R_world_arm @ J_arm[:3], R_world_arm @ J_arm[3:]], axis=0)
+    p_world_tool, _ = tool_pose(robot, base_pose, q_arm)
+    H = transport_map(io_sfl_point(robot, base_pose), p_world_tool)
+    return jnp.concatenate([H @ io_sfl_jacobian(robot, base_pose), J_A], axis=1)
+
+
+def point_jacobian(
+    robot: Robot, base_pose: jax.Array, q_arm: jax.Array, p_tool_point: jax.Array
+) -> jax.Array:
+    """(3, 8) linear-velocity Jacobian of a point fixed to the tool, e.g. on the plank.
+
+    p = p_tool + R_world_tool p_tool_point, so v = v_tool + omega x (R p_tool_point).
+    """
+    J = jacobian(robot, base_pose, q_arm)
+    _, R_world_tool = tool_pose(robot, base_pose, q_arm)
+    return J[:3] - skew(R_world_tool @ p_tool_point) @ J[3:]
+
+
+def arm_only(J: jax.Array) -> jax.Array:
+    """J_lim: the Jacobian restricted to the arm (the two wheel columns set to zero)."""
+    return J.at[..., :2].set(0.0)
+
+
+def damped_pinv(J: jax.Array, threshold: float | jax.Array = PINV_THRESHOLD) -> jax.Array:
+    """(n, m) damped pseudo-inverse J^T (J J^T + lambda^2 I)^-1 of a wide (m, n) J.
+
+    lambda^2 = max(0, threshold^2 - sigma_min^2), with sigma_min the smallest singular
+    value of J. Away from singularities (sigma_min >= threshold) lambda = 0 and this is
+    the exact Moore-Penrose pseudo-inverse; near them every singular value sigma of J
+    gives sigma / (sigma^2 + lambda^2) <= 1 / threshold, so ||J^+||_2 <= 1 / threshold
+    everywhere and the output stays bounded.
+
+    The damping factor is held constant for differentiation (stop_gradient): gradients
+    are exact wherever lambda = 0, and drop only d(lambda)/dJ inside the damped region,
+    where eigenvalue derivatives of a near-degenerate J J^T are ill-conditioned.
+    """
+    gram = J @ J.T
+    sigma_min_sq = jnp.linalg.eigvalsh(jax.lax.stop_gradient(gram))[0]
+    damping = jnp.maximum(jnp.asarray(threshold, gram.dtype) ** 2 - sigma_min_sq, 0.0)
+    regularised = gram + damping * jnp.eye(gram.shape[0], dtype=gram.dtype)
+    factor = jax.scipy.linalg.cho_factor(regularised)
+    return jax.scipy.linalg.cho_solve(factor, J).T
+
+
+def unicycle_velocity(robot: Robot, wheel_speeds: jax.Array) -> tuple[jax.Array, jax.Array]:
+    """Forward speed v (m/s) and yaw rate w (rad/s) of the base from (w_l, w_r) (rad/s)."""
+    r, L = robot.wheel_radius, robot.wheel_separation
+    return r * (wheel_speeds[1] + wheel_speeds[0]) / 2, r * (wheel_speeds[1] - wheel_speeds[0]) / L
+
+
+def integrate_base(
+    robot: Robot, base_pose: jax.Array, wheel_speeds: jax.Array, dt: float | jax.Array
+) -> jax.Array:
+    """Exact unicycle integration of the base pose over dt at constant wheel speeds.
+
+    With constant (v, w) the wheel-axis mid-point moves on an arc: the displacement is
+    v dt sinc(w dt / 2) along the mean heading theta + w dt / 2. jnp.sinc is smooth at 0,
+    so straight-line motion and its gradients need no special case.
+    """
+    v, w = unicycle_velocity(robot, wheel_speeds)
+    dtheta = w * dt
+    mean_heading = base_pose[2] + dtheta / 2
+    chord = v * dt * jnp.sinc(dtheta / (2 * jnp.pi))
+    return jnp.stack(
+        [
+            base_pose[0] + chord * jnp.cos(mean_heading),
+            base_pose[1] + chord * jnp.sin(mean_heading),
+            base_pose[2] + dtheta,
+        ]
+    )

@@ -1,0 +1,54 @@
+"""Process-level XLA configuration that must happen before jax starts.
+
+jaxlib 0.9-0.10 on CPU runs MJX about 300x slower unless the fusion emitters are off,
+and one XLA CPU device uses about one core, so batches are split over several forced
+host devices. Both are XLA_FLAGS, read once when jax initialises its backend: they
+cannot be changed afterwards and the library never changes them at import time. The
+CLI and the test suite call `configure` first; users of the library call it at the top
+of their script (or export the same XLA_FLAGS themselves).
+"""
+
+from __future__ import annotations
+
+import os
+import sys
+
+CPU_FLAGS = ("--xla_cpu_use_fusion_emitters=false",)
+
+
+def configure(host_device_count: int | None = None) -> str:
+    """Add the CPU flags (and optionally a forced host device count) to XLA_FLAGS.
+
+    Args:
+        host_device_count: number of XLA CPU devices to create, or None to leave the
+            default (one). Use the number of cores to shard a batch over all of them.
+
+    Returns:
+        The resulting XLA_FLAGS string.
+
+    Raises:
+        RuntimeError: if jax has already initialised a backend, because the flags would
+            then silently have no effect.
+    """
+    if _jax_backend_started():
+        raise RuntimeError(
+            "jaxwbc.runtime.configure() must run before jax initialises its backend; "
+            "call it at the top of the program, before any jax computation"
+        )
+    flags = os.environ.get("XLA_FLAGS", "").split()
+    for flag in CPU_FLAGS:
+        name = flag.split("=")[0]
+        if not any(f.split("=")[0] == name for f in flags):
+            flags.append(flag)
+    if host_device_count is not None:
+        if host_device_count < 1:
+            raise ValueError(f"host_device_count={host_device_count}: must be >= 1")
+        flags = [f for f in flags if not f.startswith("--xla_force_host_platform_device_count")]
+        flags.append(f"--xla_force_host_platform_device_count={host_device_count}")
+    os.environ["XLA_FLAGS"] = " ".join(flags)
+    return os.environ["XLA_FLAGS"]
+
+
+def _jax_backend_started() -> bool:
+    xla_bridge = sys.modules.get("jax._src.xla_bridge")
+    return bool(xla_bridge is not None and getattr(xla_bridge, "_backends", None))

@@ -1,0 +1,1 @@
+"""Closed-loop simulation: MuJoCo model, plants, operator, scenarios."""

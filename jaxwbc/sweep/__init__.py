@@ -1,0 +1,1 @@
+"""Vectorised parameter sweeps and gradient tuning."""
