@@ -20,6 +20,8 @@ All functions are pure JAX, shape-static, and work in float32 and float64.
 
 from __future__ import annotations
 
+from typing import NamedTuple
+
 import jax
 import jax.numpy as jnp
 
@@ -80,19 +82,27 @@ def arm_fk(robot: Robot, q_arm: jax.Array) -> jax.Array:
     return arm_frames(robot, q_arm)[-1]
 
 
+def _jacobian_from_frames(frames: jax.Array, p: jax.Array) -> jax.Array:
+    """(6, 6): column i is (z_{i-1} x (p - o_{i-1}), z_{i-1}), revolute joint about z_{i-1}."""
+    axes = frames[:-1, :3, 2]
+    linear = jnp.cross(axes, p[None, :] - frames[:-1, :3, 3])
+    return jnp.concatenate([linear.T, axes.T], axis=0)
+
+
 def arm_jacobian(robot: Robot, q_arm: jax.Array, p_flange_point: jax.Array) -> jax.Array:
     """(6, 6) geometric arm Jacobian, in the arm base frame, of a point on the flange.
 
-    Rows: linear velocity of the point, then angular velocity of the flange. Column i is
-    (z_{i-1} x (p - o_{i-1}), z_{i-1}) for the revolute joint i about z_{i-1}.
+    Rows: linear velocity of the point, then angular velocity of the flange.
     """
     frames = arm_frames(robot, q_arm)
     flange = frames[-1]
-    p = flange[:3, :3] @ p_flange_point + flange[:3, 3]
-    axes = frames[:-1, :3, 2]
-    origins = frames[:-1, :3, 3]
-    linear = jnp.cross(axes, p[None, :] - origins)
-    return jnp.concatenate([linear.T, axes.T], axis=0)
+    return _jacobian_from_frames(frames, flange[:3, :3] @ p_flange_point + flange[:3, 3])
+
+
+def _tool_in_arm(robot: Robot, flange: jax.Array) -> tuple[jax.Array, jax.Array]:
+    return flange[:3, :3] @ robot.p_flange_tool + flange[:3, 3], flange[
+        :3, :3
+    ] @ robot.R_flange_tool
 
 
 def base_rotation(base_pose: jax.Array) -> jax.Array:
@@ -111,9 +121,7 @@ def _arm_base_in_world(robot: Robot, base_pose: jax.Array) -> tuple[jax.Array, j
 def tool_pose(robot: Robot, base_pose: jax.Array, q_arm: jax.Array) -> tuple[jax.Array, jax.Array]:
     """Tool frame in the world: (p_world_tool (3,), R_world_tool (3, 3))."""
     p_world_arm, R_world_arm = _arm_base_in_world(robot, base_pose)
-    flange = arm_fk(robot, q_arm)
-    p_arm_tool = flange[:3, :3] @ robot.p_flange_tool + flange[:3, 3]
-    R_arm_tool = flange[:3, :3] @ robot.R_flange_tool
+    p_arm_tool, R_arm_tool = _tool_in_arm(robot, arm_fk(robot, q_arm))
     return p_world_arm + R_world_arm @ p_arm_tool, R_world_arm @ R_arm_tool
 
 
@@ -165,20 +173,46 @@ def transport_map(p_world_from: jax.Array, p_world_to: jax.Array) -> jax.Array:
     return H.at[0, 5].set(-offset[1]).at[1, 5].set(offset[0])
 
 
-def jacobian(robot: Robot, base_pose: jax.Array, q_arm: jax.Array) -> jax.Array:
-    """(6, 8) augmented Jacobian J_m = [H J_B, J_A] of the tool in the world.
+class WholeBody(NamedTuple):
+    """Everything a control step needs from the kinematics, from one pass of the FK."""
 
-    Rows: tool-point linear velocity, then angular velocity, world frame. Columns:
+    p_world_tool: jax.Array  # (3,) m
+    R_world_tool: jax.Array  # (3, 3)
+    jacobian: jax.Array  # (6, 8) J_m: tool twist (world) from (w_l, w_r, qd_1..qd_6)
+    p_arm_tool: jax.Array  # (3,) m, tool point in the arm base frame
+    jacobian_arm: jax.Array  # (6, 6) arm Jacobian of the tool point, arm base frame
+
+
+def whole_body(robot: Robot, base_pose: jax.Array, q_arm: jax.Array) -> WholeBody:
+    """Tool pose and the augmented Jacobian J_m = [H J_B, J_A], sharing one FK pass.
+
+    J_m rows: tool-point linear velocity, then angular velocity, world frame. Columns:
     (w_l, w_r, qd_1..qd_6). J_A is the arm's geometric Jacobian of the tool point
     rotated into the world: because both rows are world-frame vectors about the tool
     point, the paper's adjoint maps reduce to the rotation R_world_arm on each block.
     """
-    _, R_world_arm = _arm_base_in_world(robot, base_pose)
-    J_arm = arm_jacobian(robot, q_arm, robot.p_flange_tool)
+    p_world_arm, R_world_arm = _arm_base_in_world(robot, base_pose)
+    frames = arm_frames(robot, q_arm)
+    p_arm_tool, R_arm_tool = _tool_in_arm(robot, frames[-1])
+    J_arm = _jacobian_from_frames(frames, p_arm_tool)
     J_A = jnp.concatenate([R_world_arm @ J_arm[:3], R_world_arm @ J_arm[3:]], axis=0)
-    p_world_tool, _ = tool_pose(robot, base_pose, q_arm)
+    p_world_tool = p_world_arm + R_world_arm @ p_arm_tool
     H = transport_map(io_sfl_point(robot, base_pose), p_world_tool)
-    return jnp.concatenate([H @ io_sfl_jacobian(robot, base_pose), J_A], axis=1)
+    J_m = jnp.concatenate([H @ io_sfl_jacobian(robot, base_pose), J_A], axis=1)
+    return WholeBody(p_world_tool, R_world_arm @ R_arm_tool, J_m, p_arm_tool, J_arm)
+
+
+def jacobian(robot: Robot, base_pose: jax.Array, q_arm: jax.Array) -> jax.Array:
+    """(6, 8) augmented Jacobian J_m = [H J_B, J_A] of the tool (see `whole_body`)."""
+    return whole_body(robot, base_pose, q_arm).jacobian
+
+
+def offset_point_jacobian(J: jax.Array, offset_world: jax.Array) -> jax.Array:
+    """(3, n) linear-velocity Jacobian of the point p_tool + offset_world, from J_m.
+
+    v = v_tool + omega x offset = v_tool - [offset]x omega.
+    """
+    return J[:3] - skew(offset_world) @ J[3:]
 
 
 def point_jacobian(
@@ -186,11 +220,10 @@ def point_jacobian(
 ) -> jax.Array:
     """(3, 8) linear-velocity Jacobian of a point fixed to the tool, e.g. on the plank.
 
-    p = p_tool + R_world_tool p_tool_point, so v = v_tool + omega x (R p_tool_point).
+    `p_tool_point` is the point in the tool frame: p = p_tool + R_world_tool p_tool_point.
     """
-    J = jacobian(robot, base_pose, q_arm)
-    _, R_world_tool = tool_pose(robot, base_pose, q_arm)
-    return J[:3] - skew(R_world_tool @ p_tool_point) @ J[3:]
+    kin = whole_body(robot, base_pose, q_arm)
+    return offset_point_jacobian(kin.jacobian, kin.R_world_tool @ p_tool_point)
 
 
 def arm_only(J: jax.Array) -> jax.Array:
