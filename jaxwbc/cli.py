@@ -11,6 +11,7 @@ import argparse
 import sys
 
 from jaxwbc import __version__, runtime
+from jaxwbc.sim import command as sim_command
 
 
 def _check(args: argparse.Namespace) -> int:
@@ -20,6 +21,34 @@ def _check(args: argparse.Namespace) -> int:
     from jaxwbc import selfcheck
 
     return 0 if selfcheck.run(n=args.configurations, seed=args.seed) else 1
+
+
+def _export(args: argparse.Namespace) -> int:
+    from jaxwbc import export
+
+    return export.command(args)
+
+
+def _add_export(commands) -> None:
+    parser = commands.add_parser(
+        "export",
+        help="serialise the controller step with jax.export into one artifact",
+        description="Write the single-step controller as one file (JSON header + "
+        "jax.export payload) that runs with jax alone; see examples/run_exported.py.",
+    )
+    parser.add_argument("--params", metavar="FILE", help="JSON or TOML file of Params overrides")
+    parser.add_argument("--out", default="controller.jaxwbc", metavar="PATH")
+    parser.add_argument("--dtype", choices=("float32", "float64"), default="float64")
+    parser.add_argument(
+        "--platform", action="append", metavar="NAME",
+        help="target platform, repeatable (default: cpu)",
+    )  # fmt: skip
+    parser.add_argument(
+        "--tunable", action="store_true",
+        help="take Params as an input instead of baking the gains in",
+    )  # fmt: skip
+    parser.add_argument("--max-obstacles", type=int, default=4, metavar="K")
+    parser.set_defaults(handler=_export)
 
 
 def build_parser() -> argparse.ArgumentParser:
@@ -48,6 +77,8 @@ def build_parser() -> argparse.ArgumentParser:
     check.add_argument("--configurations", type=int, default=200, metavar="N")
     check.add_argument("--seed", type=int, default=0)
     check.set_defaults(handler=_check)
+    _add_export(commands)
+    sim_command.add_parser(commands)
     return parser
 
 

@@ -32,6 +32,21 @@ from jaxwbc.control.robot import Robot
 PINV_THRESHOLD = 0.05
 
 
+def mm(a: jax.Array, b: jax.Array) -> jax.Array:
+    """a @ b for the small matrices and vectors of this package, as multiply-and-sum.
+
+    XLA on CPU runs each `dot` as a separate library call of about a microsecond, and
+    batches of tiny dots under `vmap` about ten times slower than the same arithmetic
+    written elementwise, which XLA fuses with its neighbours (measured: a chain of
+    eight 4x4 products at batch 1024 took 1.17 ms as dots, 0.11 ms this way).
+    """
+    if a.ndim == 1:
+        return jnp.sum(a[:, None] * b, axis=0)
+    if b.ndim == 1:
+        return jnp.sum(a * b[None, :], axis=1)
+    return jnp.sum(a[:, :, None] * b[None, :, :], axis=1)
+
+
 def rot_z(angle: jax.Array) -> jax.Array:
     """(3, 3) rotation by `angle` about z."""
     c, s = jnp.cos(angle), jnp.sin(angle)
@@ -73,7 +88,7 @@ def arm_frames(robot: Robot, q_arm: jax.Array) -> jax.Array:
     links = jax.vmap(_dh)(q_arm, robot.dh_d, robot.dh_a, robot.dh_alpha)
     frames = [jnp.eye(4, dtype=links.dtype)]
     for link in links:
-        frames.append(frames[-1] @ link)
+        frames.append(mm(frames[-1], link))
     return jnp.stack(frames)
 
 
@@ -96,13 +111,12 @@ def arm_jacobian(robot: Robot, q_arm: jax.Array, p_flange_point: jax.Array) -> j
     """
     frames = arm_frames(robot, q_arm)
     flange = frames[-1]
-    return _jacobian_from_frames(frames, flange[:3, :3] @ p_flange_point + flange[:3, 3])
+    return _jacobian_from_frames(frames, mm(flange[:3, :3], p_flange_point) + flange[:3, 3])
 
 
 def _tool_in_arm(robot: Robot, flange: jax.Array) -> tuple[jax.Array, jax.Array]:
-    return flange[:3, :3] @ robot.p_flange_tool + flange[:3, 3], flange[
-        :3, :3
-    ] @ robot.R_flange_tool
+    rotation = flange[:3, :3]
+    return mm(rotation, robot.p_flange_tool) + flange[:3, 3], mm(rotation, robot.R_flange_tool)
 
 
 def base_rotation(base_pose: jax.Array) -> jax.Array:
@@ -113,8 +127,8 @@ def base_rotation(base_pose: jax.Array) -> jax.Array:
 def _arm_base_in_world(robot: Robot, base_pose: jax.Array) -> tuple[jax.Array, jax.Array]:
     R_world_base = base_rotation(base_pose)
     p_world_base = jnp.stack([base_pose[0], base_pose[1], jnp.zeros_like(base_pose[0])])
-    R_world_arm = R_world_base @ rot_z(robot.yaw_base_arm)
-    p_world_arm = p_world_base + R_world_base @ robot.p_base_arm
+    R_world_arm = mm(R_world_base, rot_z(robot.yaw_base_arm))
+    p_world_arm = p_world_base + mm(R_world_base, robot.p_base_arm)
     return p_world_arm, R_world_arm
 
 
@@ -122,7 +136,7 @@ def tool_pose(robot: Robot, base_pose: jax.Array, q_arm: jax.Array) -> tuple[jax
     """Tool frame in the world: (p_world_tool (3,), R_world_tool (3, 3))."""
     p_world_arm, R_world_arm = _arm_base_in_world(robot, base_pose)
     p_arm_tool, R_arm_tool = _tool_in_arm(robot, arm_fk(robot, q_arm))
-    return p_world_arm + R_world_arm @ p_arm_tool, R_world_arm @ R_arm_tool
+    return p_world_arm + mm(R_world_arm, p_arm_tool), mm(R_world_arm, R_arm_tool)
 
 
 def io_sfl_point(robot: Robot, base_pose: jax.Array) -> jax.Array:
@@ -195,11 +209,11 @@ def whole_body(robot: Robot, base_pose: jax.Array, q_arm: jax.Array) -> WholeBod
     frames = arm_frames(robot, q_arm)
     p_arm_tool, R_arm_tool = _tool_in_arm(robot, frames[-1])
     J_arm = _jacobian_from_frames(frames, p_arm_tool)
-    J_A = jnp.concatenate([R_world_arm @ J_arm[:3], R_world_arm @ J_arm[3:]], axis=0)
-    p_world_tool = p_world_arm + R_world_arm @ p_arm_tool
+    J_A = jnp.concatenate([mm(R_world_arm, J_arm[:3]), mm(R_world_arm, J_arm[3:])], axis=0)
+    p_world_tool = p_world_arm + mm(R_world_arm, p_arm_tool)
     H = transport_map(io_sfl_point(robot, base_pose), p_world_tool)
-    J_m = jnp.concatenate([H @ io_sfl_jacobian(robot, base_pose), J_A], axis=1)
-    return WholeBody(p_world_tool, R_world_arm @ R_arm_tool, J_m, p_arm_tool, J_arm)
+    J_m = jnp.concatenate([mm(H, io_sfl_jacobian(robot, base_pose)), J_A], axis=1)
+    return WholeBody(p_world_tool, mm(R_world_arm, R_arm_tool), J_m, p_arm_tool, J_arm)
 
 
 def jacobian(robot: Robot, base_pose: jax.Array, q_arm: jax.Array) -> jax.Array:
@@ -212,7 +226,7 @@ def offset_point_jacobian(J: jax.Array, offset_world: jax.Array) -> jax.Array:
 
     v = v_tool + omega x offset = v_tool - [offset]x omega.
     """
-    return J[:3] - skew(offset_world) @ J[3:]
+    return J[:3] - mm(skew(offset_world), J[3:])
 
 
 def point_jacobian(
@@ -223,7 +237,7 @@ def point_jacobian(
     `p_tool_point` is the point in the tool frame: p = p_tool + R_world_tool p_tool_point.
     """
     kin = whole_body(robot, base_pose, q_arm)
-    return offset_point_jacobian(kin.jacobian, kin.R_world_tool @ p_tool_point)
+    return offset_point_jacobian(kin.jacobian, mm(kin.R_world_tool, p_tool_point))
 
 
 def arm_only(J: jax.Array) -> jax.Array:
@@ -231,25 +245,76 @@ def arm_only(J: jax.Array) -> jax.Array:
     return J.at[..., :2].set(0.0)
 
 
+def _cholesky(G: jax.Array) -> list[list[jax.Array]]:
+    """Lower Cholesky factor of a small SPD matrix, unrolled into scalar operations.
+
+    The matrices here are 6x6: unrolled, the factorisation is a few hundred scalar
+    operations that XLA fuses, and under `vmap` each is one vector operation over the
+    batch, where LAPACK would loop over tiny matrices one call at a time. Pivots are
+    floored at the smallest normal number so that rounding cannot produce a NaN.
+    """
+    m = G.shape[0]
+    tiny = jnp.finfo(G.dtype).tiny
+    L = [[None] * m for _ in range(m)]
+    for j in range(m):
+        pivot = G[j, j] - sum((L[j][k] ** 2 for k in range(j)), jnp.zeros((), G.dtype))
+        L[j][j] = jnp.sqrt(jnp.maximum(pivot, tiny))
+        for i in range(j + 1, m):
+            dot = sum((L[i][k] * L[j][k] for k in range(j)), jnp.zeros((), G.dtype))
+            L[i][j] = (G[i, j] - dot) / L[j][j]
+    return L
+
+
+def _cholesky_solve(L: list[list[jax.Array]], B: jax.Array) -> jax.Array:
+    """(L L^T)^{-1} B for B of shape (m,) or (m, k), by forward and back substitution."""
+    m = len(L)
+    y = []
+    for i in range(m):
+        y.append((B[i] - sum((L[i][k] * y[k] for k in range(i)), jnp.zeros_like(B[i]))) / L[i][i])
+    x = [None] * m
+    for i in reversed(range(m)):
+        rest = sum((L[k][i] * x[k] for k in range(i + 1, m)), jnp.zeros_like(B[i]))
+        x[i] = (y[i] - rest) / L[i][i]
+    return jnp.stack(x)
+
+
+def smallest_eigenvalue(G: jax.Array, shift: jax.Array, iterations: int = 4) -> jax.Array:
+    """Upper bound of lambda_min of a small SPD matrix, tight after a few iterations.
+
+    Shifted inverse iteration on G + shift I from the all-ones vector, then the
+    Rayleigh quotient x'Gx / x'x, which is never below lambda_min. The error contracts
+    by (lambda_1 + shift) / (lambda_2 + shift) per iteration: near a singularity of
+    J_m (lambda_1 ~ 0, lambda_2 ~ 0.1, shift = threshold^2) by about 40 per iteration.
+    """
+    m = G.shape[0]
+    L = _cholesky(G + shift * jnp.eye(m, dtype=G.dtype))
+    x = jnp.ones((m,), G.dtype)
+    for _ in range(iterations):
+        x = _cholesky_solve(L, x)
+        x = x / jnp.sqrt(jnp.sum(x * x))
+    return jnp.sum(x * mm(G, x))
+
+
 def damped_pinv(J: jax.Array, threshold: float | jax.Array = PINV_THRESHOLD) -> jax.Array:
     """(n, m) damped pseudo-inverse J^T (J J^T + lambda^2 I)^-1 of a wide (m, n) J.
 
-    lambda^2 = max(0, threshold^2 - sigma_min^2), with sigma_min the smallest singular
-    value of J. Away from singularities (sigma_min >= threshold) lambda = 0 and this is
-    the exact Moore-Penrose pseudo-inverse; near them every singular value sigma of J
-    gives sigma / (sigma^2 + lambda^2) <= 1 / threshold, so ||J^+||_2 <= 1 / threshold
-    everywhere and the output stays bounded.
+    lambda^2 = max(0, threshold^2 - s), with s the Rayleigh-quotient estimate of
+    sigma_min^2 (`smallest_eigenvalue`), which is never below the true sigma_min^2.
+    Away from singularities (sigma_min >= threshold) lambda = 0 exactly and this is the
+    exact Moore-Penrose pseudo-inverse; near them every singular value sigma of J gives
+    sigma / (sigma^2 + lambda^2) <= 1 / threshold (up to the estimate's convergence,
+    tested to 1e-9), so the output stays bounded.
 
     The damping factor is held constant for differentiation (stop_gradient): gradients
     are exact wherever lambda = 0, and drop only d(lambda)/dJ inside the damped region,
     where eigenvalue derivatives of a near-degenerate J J^T are ill-conditioned.
     """
-    gram = J @ J.T
-    sigma_min_sq = jnp.linalg.eigvalsh(jax.lax.stop_gradient(gram))[0]
-    damping = jnp.maximum(jnp.asarray(threshold, gram.dtype) ** 2 - sigma_min_sq, 0.0)
+    gram = mm(J, J.T)
+    threshold_sq = jnp.asarray(threshold, gram.dtype) ** 2
+    sigma_min_sq = smallest_eigenvalue(jax.lax.stop_gradient(gram), threshold_sq)
+    damping = jax.lax.stop_gradient(jnp.maximum(threshold_sq - sigma_min_sq, 0.0))
     regularised = gram + damping * jnp.eye(gram.shape[0], dtype=gram.dtype)
-    factor = jax.scipy.linalg.cho_factor(regularised)
-    return jax.scipy.linalg.cho_solve(factor, J).T
+    return _cholesky_solve(_cholesky(regularised), J).T
 
 
 def unicycle_velocity(robot: Robot, wheel_speeds: jax.Array) -> tuple[jax.Array, jax.Array]:

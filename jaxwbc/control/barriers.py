@@ -1,0 +1,185 @@
+"""Control barrier function (CBF) rows: plank-obstacle safety, workspace cylinders,
+joint position limits.
+
+Every task returns the same small contract, `Rows`: a block of constraint rows on the
+joint velocities qdot (8,), each relaxed by its own slack delta,
+
+    lower <= normal . qdot + delta <= upper,
+
+with the barrier value h and the slack weight of each row; the controller stacks the
+blocks into the QP. A CBF h(q, t) >= 0 is kept invariant by asking
+
+    dh/dt = (dh/dq) qdot + dh/dt|_q >= -gamma h     (linear class-K function gamma h),
+
+i.e. normal = dh/dq, lower = -gamma h - dh/dt|_q, upper = +inf. A masked row has
+lower = -inf, upper = +inf and a zero normal: it constrains nothing, and its slack,
+being free and penalised, is 0, so it costs nothing.
+"""
+
+from __future__ import annotations
+
+from typing import NamedTuple
+
+import jax
+import jax.numpy as jnp
+
+from jaxwbc.control import kinematics
+
+
+class Rows(NamedTuple):
+    """A block of k slack-relaxed constraint rows on qdot."""
+
+    normal: jax.Array  # (k, 8) dh/dq for each row
+    lower: jax.Array  # (k,) lower bound on normal . qdot + delta, -inf if none
+    upper: jax.Array  # (k,) upper bound, +inf if none
+    value: jax.Array  # (k,) barrier value h (m^2 for distances, rad for joints)
+    weight: jax.Array  # (k,) slack weight l_m in the cost l_m delta^2
+    mask: jax.Array  # (k,) bool: the row is in force
+
+
+def _masked(rows: Rows) -> Rows:
+    inf = jnp.asarray(jnp.inf, rows.lower.dtype)
+    mask = rows.mask
+    return rows._replace(
+        normal=jnp.where(mask[:, None], rows.normal, 0.0),
+        lower=jnp.where(mask, rows.lower, -inf),
+        upper=jnp.where(mask, rows.upper, inf),
+    )
+
+
+def stack(*blocks: Rows) -> Rows:
+    """Concatenate blocks of rows (masked rows already neutralised) in the given order."""
+    return Rows(*(jnp.concatenate(parts) for parts in zip(*map(_masked, blocks), strict=True)))
+
+
+def closest_on_segment(start: jax.Array, end: jax.Array, point: jax.Array):
+    """Closest point of the segment [start, end] to `point`: (parameter s in [0, 1], point)."""
+    axis = end - start
+    s = jnp.clip(jnp.dot(point - start, axis) / jnp.dot(axis, axis), 0.0, 1.0)
+    return s, start + s * axis
+
+
+def plank_safety(
+    params,
+    robot,
+    kin: kinematics.WholeBody,
+    obstacles: jax.Array,
+    obstacle_velocities: jax.Array,
+    obstacle_mask: jax.Array,
+    wheel_speeds_prev: jax.Array,
+) -> tuple[Rows, jax.Array]:
+    """Safety rows between the plank capsule and each obstacle point; and the distances.
+
+    The capsule is the segment from the tool point p_E to the far end
+    p_E + length R_world_tool axis, inflated by the plank half-width r_c (two
+    hemispheres and a cylinder). For an obstacle x_o with closest segment point x_c,
+    d = ||x_o - x_c|| - r_c and the paper's barrier is h = d^2 - D_min^2.
+
+    Sign derivation. Let n = (x_c - x_o) / ||x_c - x_o||, the unit vector from the
+    obstacle to the plank. By the envelope theorem (x_c minimises the distance over
+    the segment, so moving along the segment changes it only to second order, and at a
+    clipped end the constraint s in [0, 1] is what holds s), the distance changes as
+        dd/dt = n . (v_c - v_o),    v_c = J_c qdot,
+    where J_c is the Jacobian of the plank's material point at x_c. Hence
+        dh/dt = 2 d n . J_c qdot - 2 d n . v_o >= -gamma h.
+    The paper prints 2 (x_obs - x_c)^T J_lim qdot >= -alpha(h) + delta: its gradient
+    points from the plank to the obstacle, which is the direction that *decreases* the
+    distance, so it would steer the plank into the obstacle; the row here has the
+    opposite (correct) sign, and the slack on the relaxing side.
+
+    Two departures, both inactive wherever the plank is outside the obstacle's
+    capsule: h = d |d| - D_min^2 (equal to d^2 - D_min^2 for d >= 0, but monotone, so
+    a point that got inside the capsule is pushed out rather than deeper in), with
+    gradient 2 |d| n; and n = 0 when the obstacle lies exactly on the axis.
+
+    Only the arm columns are decision variables (J_lim of the paper): the base does
+    not swerve because of the plank, which the operator would feel. The base's motion
+    still moves the plank, though, and a row that ignored it would let the base drive
+    the plank into an obstacle. Its contribution is predicted from the last commanded
+    wheel speeds (one control period of lag) and enters the bound like the
+    obstacle's own velocity, i.e. in the arm's view the obstacle moves by -J_c,base w:
+        2 |d| n . J_c,arm qdot >= -gamma h + 2 |d| n . (v_o - J_c,base w_prev).
+    """
+    start = kin.p_world_tool
+    end = start + kinematics.mm(kin.R_world_tool, robot.plank_length * robot.plank_axis_tool)
+
+    def one(point, velocity):
+        _, closest = closest_on_segment(start, end, point)
+        offset = closest - point
+        norm = jnp.sqrt(jnp.dot(offset, offset) + jnp.finfo(offset.dtype).tiny)
+        n = jnp.where(norm > 1e-12, offset / norm, 0.0)
+        d = norm - robot.plank_half_width
+        h = d * jnp.abs(d) - params.safety_distance**2
+        J_c = kinematics.offset_point_jacobian(kin.jacobian, closest - start)
+        base_velocity = kinematics.mm(J_c[:, :2], wheel_speeds_prev)
+        gain = 2 * jnp.abs(d)
+        normal = gain * kinematics.mm(n, kinematics.arm_only(J_c))
+        lower = -params.gain_safety * h + gain * jnp.dot(n, velocity - base_velocity)
+        return normal, lower, h, d
+
+    normal, lower, h, distance = jax.vmap(one)(obstacles, obstacle_velocities)
+    k = obstacles.shape[0]
+    rows = Rows(
+        normal=normal,
+        lower=lower,
+        upper=jnp.full((k,), jnp.inf, lower.dtype),
+        value=h,
+        weight=jnp.broadcast_to(params.weight_safety, (k,)),
+        mask=obstacle_mask & params.enable_safety,
+    )
+    return rows, distance
+
+
+def workspace_cylinders(params, kin: kinematics.WholeBody) -> Rows:
+    """Inner (R1) and outer (R2) vertical cylinders about the arm base axis.
+
+    d1^2 = x^2 + y^2 of the tool point in the arm base frame, whose velocity is the arm
+    Jacobian's linear block times the arm joint speeds (the base moves the arm base
+    with the tool, so it does not change d1):
+        d(d1^2)/dt = 2 (x, y, 0) . J_arm,lin qd_arm =: a . qdot  (wheel entries 0).
+    h_cyl1 = d1^2 - R1^2 (tool stays out of the inner cylinder: no self-collision):
+        a . qdot >= -gamma_1 h_cyl1;
+    h_cyl2 = R2^2 - d1^2 (tool stays inside the outer one: no outreach singularity):
+        -a . qdot >= -gamma_2 h_cyl2.
+    """
+    x, y = kin.p_arm_tool[0], kin.p_arm_tool[1]
+    radius_sq = x * x + y * y
+    arm_row = 2 * (x * kin.jacobian_arm[0] + y * kin.jacobian_arm[1])
+    a = jnp.concatenate([jnp.zeros((2,), arm_row.dtype), arm_row])
+    h = jnp.stack([radius_sq - params.inner_radius**2, params.outer_radius**2 - radius_sq])
+    gains = jnp.stack([params.gain_inner_cylinder, params.gain_outer_cylinder])
+    return Rows(
+        normal=jnp.stack([a, -a]),
+        lower=-gains * h,
+        upper=jnp.full((2,), jnp.inf, h.dtype),
+        value=h,
+        weight=jnp.stack([params.weight_inner_cylinder, params.weight_outer_cylinder]),
+        mask=jnp.stack(
+            [jnp.asarray(params.enable_inner_cylinder), jnp.asarray(params.enable_outer_cylinder)]
+        ),
+    )
+
+
+def joint_limits(params, q_arm: jax.Array) -> Rows:
+    """One two-sided row per arm joint for its position limits.
+
+    h_lo = q - q_min and h_hi = q_max - q give qd >= -gamma h_lo and qd <= gamma h_hi.
+    Both bound the same normal, so they share one row and one free slack:
+        -gamma (q - q_min) <= qd + delta <= gamma (q_max - q),
+    which equals two one-sided rows with non-negative slacks (only one side can be
+    violated at a time, since the interval is non-empty whenever q_min <= q_max). The
+    row's `value` is min(h_lo, h_hi), the margin to the nearer limit.
+    """
+    h_lo = q_arm - params.joint_position_min
+    h_hi = params.joint_position_max - q_arm
+    normal = jnp.concatenate(
+        [jnp.zeros((6, 2), q_arm.dtype), jnp.eye(6, dtype=q_arm.dtype)], axis=1
+    )
+    return Rows(
+        normal=normal,
+        lower=-params.gain_joint_limits * h_lo,
+        upper=params.gain_joint_limits * h_hi,
+        value=jnp.minimum(h_lo, h_hi),
+        weight=jnp.broadcast_to(params.weight_joint_limits, (6,)),
+        mask=jnp.broadcast_to(jnp.asarray(params.enable_joint_limits), (6,)),
+    )

@@ -1,0 +1,213 @@
+"""The exported controller: round trip against the live step, the no-jaxwbc loader,
+and the refusal of damaged or mismatched artifacts."""
+
+from __future__ import annotations
+
+import dataclasses
+import json
+import struct
+import subprocess
+import sys
+from pathlib import Path
+
+import jax
+import jax.numpy as jnp
+import numpy as np
+import pytest
+
+import jaxwbc
+from jaxwbc import export
+from jaxwbc.control import kinematics
+
+ROBOT = jaxwbc.Robot.mir100_ur10e(jnp.float64)
+PARAMS = jaxwbc.Params.default(jnp.float64)
+DT = 0.002
+STEPS = 150
+EXAMPLE = Path(__file__).resolve().parents[1] / "examples" / "run_exported.py"
+
+
+def live_step(params, robot, baked: bool):
+    """The live jitted step, with the gains closed over (as the baked artifact has them,
+    constant-folded by XLA) or passed as arguments (as the tunable artifact takes them).
+    The robot is a constant of both artifacts, so it is closed over here too."""
+    if baked:
+        return jax.jit(lambda state, obs, dt: jaxwbc.step(params, robot, state, obs, dt))
+    compiled = jax.jit(lambda p, state, obs, dt: jaxwbc.step(p, robot, state, obs, dt))
+    return lambda state, obs, dt: compiled(params, state, obs, dt)
+
+
+def record_trajectory(params, robot, dtype, baked=True):
+    """A closed loop of the live jitted step on a perfect-tracking plant.
+
+    Returns the observations (dict of (T, ...) arrays), the commands and the states.
+    """
+    step = live_step(params, robot, baked)
+    base, q = jnp.zeros(3, dtype), robot.q_home
+    obstacles = [[3.9, 0.3, 1.0]]
+    observations, commands, states = [], [], []
+    state = None
+    for k in range(STEPS):
+        force = [20.0 * min(1.0, k / 50), 3.0 * np.sin(k / 20), 0.0, 0.0, 0.0, 1.0]
+        if k == 90:
+            force[0] = np.nan  # one bad reading: the fault path is recorded too
+        obs = jaxwbc.Observation.create(
+            force, base, q, obstacles=obstacles, time=k * DT, max_obstacles=2, dtype=dtype
+        )
+        if state is None:
+            state = jaxwbc.init(params, robot, obs)
+        command, state, _ = step(state, obs, jnp.asarray(DT, dtype))
+        base = kinematics.integrate_base(robot, base, command.wheel_speeds, DT)
+        q = q + DT * command.joint_speeds
+        observations.append(obs)
+        commands.append(command)
+        states.append(export.flatten("state", state))
+    stack = lambda items: jax.tree.map(lambda *x: np.stack(x), *items)  # noqa: E731
+    return stack([o._asdict() for o in observations]), stack(commands), stack(states)
+
+
+def replay(loaded, observations, extra=None):
+    """Drive a loaded artifact over a recorded observation log, feeding its own state."""
+    dtype = loaded.header["dtype"]
+    inputs = dict(loaded.zero_state()) | (extra or {})
+    commands, states = [], []
+    for k in range(STEPS):
+        inputs |= {f"obs.{name}": values[k] for name, values in observations.items()}
+        inputs["reset"] = np.asarray(k == 0)
+        inputs["dt"] = np.asarray(DT, dtype)
+        outputs = jax.device_get(loaded(inputs))
+        inputs |= {n: v for n, v in outputs.items() if n.startswith("state.")}
+        commands.append((outputs["command.wheel_speeds"], outputs["command.joint_speeds"]))
+        states.append({n: v for n, v in outputs.items() if n.startswith("state.")})
+    wheels = np.stack([c[0] for c in commands])
+    joints = np.stack([c[1] for c in commands])
+    return wheels, joints, jax.tree.map(lambda *x: np.stack(x), *states)
+
+
+@pytest.fixture(scope="module")
+def recorded():
+    return record_trajectory(PARAMS, ROBOT, jnp.float64, baked=True)
+
+
+@pytest.fixture(scope="module")
+def recorded_tunable():
+    return record_trajectory(PARAMS, ROBOT, jnp.float64, baked=False)
+
+
+@pytest.fixture(scope="module")
+def artifacts(tmp_path_factory):
+    folder = tmp_path_factory.mktemp("artifacts")
+    baked = export.export_to_file(folder / "baked.jaxwbc", PARAMS, ROBOT, max_obstacles=2)
+    tunable = export.export_to_file(
+        folder / "tunable.jaxwbc", PARAMS, ROBOT, variant="tunable", max_obstacles=2
+    )
+    return {"baked": baked, "tunable": tunable}
+
+
+def test_baked_artifact_is_bit_identical_to_the_live_step(recorded, artifacts):
+    observations, commands, states = recorded
+    wheels, joints, replayed = replay(export.load(artifacts["baked"]), observations)
+    np.testing.assert_array_equal(wheels, commands.wheel_speeds)
+    np.testing.assert_array_equal(joints, commands.joint_speeds)
+    for name, values in states.items():
+        np.testing.assert_array_equal(replayed[name], values, err_msg=name)
+    assert np.abs(joints).max() > 1e-2  # the trajectory does move the arm
+
+
+def test_tunable_artifact_matches_the_live_step_and_retunes(recorded, recorded_tunable, artifacts):
+    observations, commands, _ = recorded_tunable
+    loaded = export.load(artifacts["tunable"])
+    params_inputs = {k: np.asarray(v) for k, v in export.flatten("params", PARAMS).items()}
+    wheels, joints, _ = replay(loaded, observations, params_inputs)
+    np.testing.assert_array_equal(joints, commands.joint_speeds)
+    np.testing.assert_array_equal(wheels, commands.wheel_speeds)
+    # Retuned through the inputs: equals the live step with those gains, no re-export.
+    retuned = dataclasses.replace(PARAMS, alpha_a=jnp.asarray(2.0), beta=jnp.asarray(0.8))
+    live = record_trajectory(retuned, ROBOT, jnp.float64, baked=False)
+    inputs = {k: np.asarray(v) for k, v in export.flatten("params", retuned).items()}
+    _, joints_retuned, _ = replay(loaded, live[0], inputs)
+    np.testing.assert_array_equal(joints_retuned, live[1].joint_speeds)
+    assert np.abs(joints_retuned - joints).max() > 0
+    # Baked and tunable differ only by XLA's constant folding of the gains: ulps.
+    np.testing.assert_allclose(joints, recorded[1].joint_speeds, rtol=0, atol=1e-12)
+
+
+def test_example_runs_without_jaxwbc_and_reproduces_the_live_commands(
+    recorded, artifacts, tmp_path
+):
+    observations, commands, _ = recorded
+    log = tmp_path / "observations.npz"
+    np.savez(log, **observations)
+    out = tmp_path / "commands.npz"
+    result = subprocess.run(
+        [sys.executable, str(EXAMPLE), str(artifacts["baked"]), str(log), "--out", str(out),
+         "--no-sleep"],
+        capture_output=True, text=True, timeout=300, check=False,
+    )  # fmt: skip
+    assert result.returncode == 0, result.stderr
+    assert "jaxwbc imported: False" in result.stdout
+    produced = np.load(out)
+    np.testing.assert_array_equal(produced["wheel_speeds"], commands.wheel_speeds)
+    np.testing.assert_array_equal(produced["joint_speeds"], commands.joint_speeds)
+    assert produced["fault"][90] == 1 and np.all(np.delete(produced["fault"], 90) == 0)
+
+
+def test_live_controller_class_matches_the_jitted_step(recorded):
+    observations, _, _ = recorded
+    controller = jaxwbc.Controller(PARAMS, ROBOT, dt=DT)
+    step = jax.jit(jaxwbc.step)
+    state = None
+    for k in range(20):
+        obs = jaxwbc.Observation(**{n: jnp.asarray(v[k]) for n, v in observations.items()})
+        if k == 0:
+            controller.init(obs)
+            state = jaxwbc.init(PARAMS, ROBOT, obs)
+        command = controller.step(obs)
+        expected, state, _ = step(PARAMS, ROBOT, state, obs, DT)
+        np.testing.assert_array_equal(command.joint_speeds, expected.joint_speeds)
+        np.testing.assert_array_equal(command.wheel_speeds, expected.wheel_speeds)
+    assert float(controller.state.tank_energy) == float(state.tank_energy)
+
+
+# --- damaged and mismatched artifacts ---------------------------------------------------
+
+
+def _rewrite_header(data: bytes, **changes) -> bytes:
+    header, payload = export.read_header(data)
+    header |= changes
+    header["checksum"] = export._checksum(header, payload)
+    body = json.dumps(header, sort_keys=True, separators=(",", ":")).encode()
+    return export.MAGIC + struct.pack("<Q", len(body)) + body + payload
+
+
+@pytest.mark.parametrize(
+    ("damage", "message"),
+    [
+        (lambda d: d[: len(d) - 100], "truncated artifact: payload has"),
+        (lambda d: d[:30], "truncated artifact: header needs"),
+        (lambda d: d[:5], "truncated artifact"),
+        (lambda d: d[:-50] + bytes([d[-50] ^ 0xFF]) + d[-49:], "checksum mismatch"),
+        (lambda d: d.replace(b'"variant":"baked"', b'"variant":"bakeD"'), "checksum mismatch"),
+        (lambda d: b"PICKLE\x00\x01" + d[8:], "not a jaxwbc artifact: magic"),
+        (lambda d: _rewrite_header(d, format_version=99), "unsupported artifact format_version 99"),
+        (lambda d: _rewrite_header(d, jax_version="0.1.0"),
+         "version mismatch: artifact exported with jax 0.1.0"),
+        (lambda d: _rewrite_header(d, platforms=["cuda"]), "platform mismatch"),
+    ],
+)  # fmt: skip
+def test_damaged_or_mismatched_artifacts_are_refused(artifacts, tmp_path, damage, message):
+    path = tmp_path / "damaged.jaxwbc"
+    path.write_bytes(damage(artifacts["baked"].read_bytes()))
+    with pytest.raises(export.ArtifactError, match=message):
+        export.load(path)
+
+
+def test_params_file_round_trips_and_rejects_unknown_fields(tmp_path):
+    tuned = dataclasses.replace(PARAMS, alpha_a=jnp.asarray(3.5), eta=jnp.asarray(0.7))
+    path = tmp_path / "tuned.json"
+    path.write_text(json.dumps(export.params_to_json(tuned)))
+    loaded = export.load_params(path, jnp.float64)
+    for a, b in zip(jax.tree.leaves(loaded), jax.tree.leaves(tuned), strict=True):
+        np.testing.assert_array_equal(a, b)
+    path.write_text(json.dumps({"alpha_b": 1.0}))
+    with pytest.raises(jaxwbc.ConfigError, match=r"Params\.alpha_b"):
+        export.load_params(path)
