@@ -11,7 +11,6 @@ import argparse
 import sys
 
 from jaxwbc import __version__, runtime
-from jaxwbc.sim import command as sim_command
 
 
 def _check(args: argparse.Namespace) -> int:
@@ -78,7 +77,6 @@ def build_parser() -> argparse.ArgumentParser:
     check.add_argument("--seed", type=int, default=0)
     check.set_defaults(handler=_check)
     _add_export(commands)
-    sim_command.add_parser(commands)
     return parser
 
 
