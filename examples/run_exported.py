@@ -63,49 +63,51 @@ def main(argv=None) -> int:
 
     header, exported = read_artifact(args.artifact)
     step = jax.jit(exported.call)
-    schema = {entry["name"]: entry for entry in header["inputs"]}
-    dtype = header["dtype"]
+    vectors = header["vectors"]
+    dtype = np.dtype(header["dtype"])
     with np.load(args.observations) as archive:
         log = {field: archive[field] for field in archive.files}
     steps = log["time"].shape[0]
     dt = 1.0 / args.rate
 
-    inputs = {
-        name: np.zeros(entry["shape"], entry["dtype"])
-        for name, entry in schema.items()
-        if name.startswith(("state.", "params."))
-    }
+    def where(vector, name):  # the slice of `vector` that holds the array `name`
+        field = next(f for f in vectors[vector]["fields"] if f["name"] == name)
+        return slice(field["offset"], field["offset"] + int(np.prod(field["shape"])))
+
+    inputs = np.zeros(vectors["input"]["size"], dtype)
+    obs_slices = {name: where("input", f"obs.{name}") for name in log}
+    reset, dt_slot = where("input", "reset"), where("input", "dt")
+    outputs_wanted = ["command.wheel_speeds", "command.joint_speeds", "info.fault",
+                      "info.tank_energy"]  # fmt: skip
+    out_slices = {name: where("output", name) for name in outputs_wanted}
+    extra = ()
     if header["variant"] == "tunable":  # the exported gains, editable here
-        for name in inputs:
-            if name.startswith("params."):
-                inputs[name] = np.asarray(header["params"][name[7:]], dtype)
-    recorded = {"wheel_speeds": [], "joint_speeds": [], "fault": [], "tank_energy": []}
-    states = []
-    latencies = []
+        params = np.concatenate(
+            [np.ravel(header["params"][f["name"][7:]]) for f in vectors["params"]["fields"]]
+        ).astype(dtype)
+        extra = (params,)
+    state = np.zeros(vectors["state"]["size"], dtype)  # stays on the device after step 0
+    recorded = {name.split(".")[1]: [] for name in outputs_wanted}
+    states, latencies = [], []
     next_tick = time.perf_counter()
     for k in range(steps):
-        for field in log:
-            inputs[f"obs.{field}"] = log[field][k]
-        inputs["reset"] = np.asarray(k == 0)
-        inputs["dt"] = np.asarray(dt, dtype)
         start = time.perf_counter()
-        outputs = step(inputs)
-        outputs = jax.device_get(outputs)
+        for name, slot in obs_slices.items():
+            inputs[slot] = np.ravel(log[name][k])
+        inputs[reset] = 1.0 if k == 0 else 0.0
+        inputs[dt_slot] = dt
+        state, output = step(inputs, state, *extra)
+        output = np.asarray(output)  # the one transfer back: command and diagnostics
         latencies.append(time.perf_counter() - start)
-        for name, value in outputs.items():
-            if name.startswith("state."):
-                inputs[name] = value
-        states.append({n: v for n, v in outputs.items() if n.startswith("state.")})
-        recorded["wheel_speeds"].append(outputs["command.wheel_speeds"])
-        recorded["joint_speeds"].append(outputs["command.joint_speeds"])
-        recorded["fault"].append(outputs["info.fault"])
-        recorded["tank_energy"].append(outputs["info.tank_energy"])
+        for name, slot in out_slices.items():
+            recorded[name.split(".")[1]].append(output[slot])
+        states.append(state)
         next_tick += dt
         if not args.no_sleep:
             time.sleep(max(0.0, next_tick - time.perf_counter()))
 
-    state_arrays = {name: np.stack([s[name] for s in states]) for name in states[0]}
-    np.savez(args.out, **{k: np.stack(v) for k, v in recorded.items()}, **state_arrays)
+    recorded["fault"] = [np.round(f).astype(np.int32) for f in recorded["fault"]]
+    np.savez(args.out, **{k: np.stack(v) for k, v in recorded.items()}, state=np.stack(states))
     warm = np.asarray(latencies[1:]) * 1e6
     print(
         f"{steps} steps at {args.rate:g} Hz: median {np.median(warm):.0f} us, "

@@ -13,16 +13,22 @@ every array), the parameters baked in (or the defaults of a tunable artifact), t
 robot geometry, and `checksum`: the SHA-256 of the header JSON without that key
 (canonical form: sorted keys, no spaces) followed by the payload. No pickle anywhere.
 
-Calling convention (the same for both variants): one dict of named arrays in, one out.
+Calling convention (the same for both variants): a few packed vectors in and out, so
+that a 500 Hz loop moves three arrays per step, not dozens.
 
-    inputs  = {"reset": () bool, "dt": () float, "obs.<field>": ..., "state.<field>": ...,
-               ["params.<field>": ... for the tunable variant]}
-    outputs = {"command.wheel_speeds": (2,), "command.joint_speeds": (6,),
-               "state.<field>": ..., "info.<field>": ...}
+    state, output = step(input, state[, params])
 
-Feed the outputs' "state.*" entries back as the next inputs' "state.*". With
-reset = True the function ignores the state given (zeros of the schema's shapes will
-do) and starts from `jaxwbc.init` on that observation: the first call of a loop.
+- `input` (header "vectors.input"): reset, dt, then every `Observation` field, raveled,
+  at the offsets the header gives (booleans and integers as 0/1 and exact integers);
+- `state`: the controller state, opaque to the caller: feed each call's output state
+  to the next call (it can stay on the device);
+- `params` (tunable variant only): every `Params` leaf, raveled;
+- `output`: the command (wheel speeds, joint speeds) and every `Info` field.
+
+Every vector has the artifact's dtype; the header's entries (name, offset, shape,
+kind, unit, frame) say where each named array lies. With reset = 1 the function ignores
+the state given (zeros of the right size will do) and starts from `jaxwbc.init` on that
+observation: the first call of a loop.
 
 Variants: `baked` compiles the gains in as constants; `tunable` takes every `Params`
 leaf as an input, so the robot can retune without re-exporting (the static task
@@ -95,6 +101,12 @@ _STATE_DOC = {
 }
 
 
+_HEAD_DOC = {
+    "reset": ("", "1 on the first call: start from init(params, robot, obs)"),
+    "dt": ("s", "control period"),
+}
+
+
 class ArtifactError(ValueError):
     """An artifact failed one of the checks of `load`; the message says which."""
 
@@ -120,21 +132,50 @@ def unflatten(prefix: str, template, named: Mapping[str, jax.Array]):
     )
 
 
-def _schema(named: Mapping[str, jax.Array], docs: Mapping[str, tuple[str, str]]) -> list[dict]:
-    entries = []
-    for name, value in named.items():
-        field = name.split(".", 1)[1].split(".")[0]
+def layout(named: Mapping[str, jax.Array], docs: Mapping[str, tuple[str, str]]) -> dict:
+    """Header entry of one packed vector: its size and where each named array lies.
+
+    Names are laid out in sorted order, the order in which jax flattens a dict, so a
+    layout computed from `jax.eval_shape` agrees with the one `pack` writes.
+    """
+    fields, offset = [], 0
+    for name, value in sorted(named.items()):
+        field = name.split(".", 1)[-1].split(".")[0]
         unit, frame = docs.get(field, ("", ""))
-        entries.append(
-            {
-                "name": name,
-                "shape": list(value.shape),
-                "dtype": str(value.dtype),
-                "unit": unit,
-                "frame": frame,
-            }
+        dtype = jnp.dtype(value.dtype)
+        kind = (
+            "bool"
+            if dtype == jnp.bool_
+            else "int"
+            if jnp.issubdtype(dtype, jnp.integer)
+            else "float"
         )
-    return entries
+        size = int(np.prod(value.shape))
+        fields.append(
+            {"name": name, "offset": offset, "shape": list(value.shape), "kind": kind,
+             "dtype": str(dtype), "unit": unit, "frame": frame}
+        )  # fmt: skip
+        offset += size
+    return {"size": offset, "fields": fields}
+
+
+def pack(named: Mapping[str, jax.Array], dtype) -> jax.Array:
+    """Ravel and concatenate named arrays, in sorted name order, into one vector."""
+    return jnp.concatenate(
+        [jnp.ravel(jnp.asarray(named[name])).astype(dtype) for name in sorted(named)]
+    )
+
+
+def unpack(vector, vector_layout: Mapping) -> dict:
+    """Inverse of `pack`: the named arrays, back in their own shapes and dtypes."""
+    named = {}
+    for field in vector_layout["fields"]:
+        size = int(np.prod(field["shape"]))
+        chunk = vector[field["offset"] : field["offset"] + size].reshape(field["shape"])
+        if field["kind"] != "float":  # integers and booleans travel as exact floats
+            chunk = chunk.round()
+        named[field["name"]] = chunk.astype(field["dtype"])
+    return named
 
 
 # --- export --------------------------------------------------------------------------
@@ -172,31 +213,46 @@ def load_params(path: str | Path, dtype=None) -> ctl.Params:
     return ctl.Params.default(dtype, **overrides)
 
 
-def _example_inputs(params, robot, max_obstacles, dtype, variant):
+def _templates(params, robot, max_obstacles, dtype):
     obs = ctl.Observation.create(
         np.zeros(6), np.zeros(3), np.asarray(robot.q_home), max_obstacles=max_obstacles, dtype=dtype
     )
-    state = ctl.init(params, robot, obs)
-    inputs = {"reset": jnp.asarray(True), "dt": jnp.asarray(0.002, dtype)}
-    inputs |= flatten("obs", obs) | flatten("state", state)
-    if variant == "tunable":
-        inputs |= flatten("params", params)
-    return inputs, obs, state
+    head = {"reset": jnp.asarray(True), "dt": jnp.asarray(0.002, dtype)}
+    return head | flatten("obs", obs), obs, ctl.init(params, robot, obs)
 
 
-def build_function(params: ctl.Params, robot: Robot, variant: str, obs_template, state_template):
-    """The dict-in, dict-out step that gets exported (see the module docstring)."""
+def build_function(params: ctl.Params, robot: Robot, variant: str, max_obstacles: int, dtype):
+    """The packed step that gets exported, and the layouts of its four vectors."""
+    input_named, obs_template, state_template = _templates(params, robot, max_obstacles, dtype)
+    layouts = {
+        "input": layout(input_named, _OBSERVATION_DOC | _HEAD_DOC),
+        "state": layout(flatten("state", state_template), _STATE_DOC),
+        "params": layout(flatten("params", params), {}),
+    }
 
-    def exported_step(inputs):
-        p = unflatten("params", params, inputs) if variant == "tunable" else params
-        obs = unflatten("obs", obs_template, inputs)
-        given = unflatten("state", state_template, inputs)
+    def packed_step(input_vector, state_vector, params_vector=None):
+        named = unpack(input_vector, layouts["input"])
+        p = params
+        if variant == "tunable":
+            p = unflatten("params", params, unpack(params_vector, layouts["params"]))
+        obs = unflatten("obs", obs_template, named)
+        given = unflatten("state", state_template, unpack(state_vector, layouts["state"]))
         fresh = ctl.init(p, robot, obs)
-        state = jax.tree.map(lambda a, b: jnp.where(inputs["reset"], a, b), fresh, given)
-        command, new_state, info = ctl.step(p, robot, state, obs, inputs["dt"])
-        return flatten("command", command) | flatten("state", new_state) | flatten("info", info)
+        state = jax.tree.map(lambda a, b: jnp.where(named["reset"], a, b), fresh, given)
+        command, new_state, info = ctl.step(p, robot, state, obs, named["dt"])
+        output = flatten("command", command) | flatten("info", info)
+        return pack(flatten("state", new_state), dtype), pack(output, dtype)
 
-    return exported_step
+    output_named = jax.eval_shape(
+        lambda: (
+            flatten("command", ctl.Command(jnp.zeros(2, dtype), jnp.zeros(6, dtype)))
+            | flatten("info", ctl.step(params, robot, state_template, obs_template, 0.002)[2])
+        )
+    )
+    layouts["output"] = layout(output_named, {**_COMMAND_DOC, **_INFO_DOC})
+    if variant == "baked":
+        del layouts["params"]
+    return packed_step, layouts
 
 
 def export(
@@ -222,36 +278,26 @@ def export(
     params = params.validate()
     cast = lambda x: jnp.asarray(x, dtype)  # noqa: E731
     params, robot = jax.tree.map(cast, params), jax.tree.map(cast, robot)
-    inputs, obs, state = _example_inputs(params, robot, max_obstacles, dtype, variant)
-    function = build_function(params, robot, variant, obs, state)
-    inputs = jax.tree.map(jnp.asarray, inputs)
-    specs = jax.tree.map(lambda x: jax.ShapeDtypeStruct(x.shape, x.dtype), inputs)
-    exported = jax.export.export(jax.jit(function), platforms=list(platforms))(specs)
-    outputs = jax.eval_shape(function, specs)
+    function, layouts = build_function(params, robot, variant, max_obstacles, dtype)
+    specs = [jax.ShapeDtypeStruct((layouts[name]["size"],), dtype) for name in ("input", "state")]
+    if variant == "tunable":
+        specs.append(jax.ShapeDtypeStruct((layouts["params"]["size"],), dtype))
+    exported = jax.export.export(jax.jit(function), platforms=list(platforms))(*specs)
     payload = bytes(exported.serialize())
     header = {
         "format": "jaxwbc-controller",
         "format_version": FORMAT_VERSION,
         "jaxwbc_version": __version__,
         "jax_version": jax.__version__,
-        "jaxlib_version": jax.lib.__version__ if hasattr(jax.lib, "__version__") else "",
+        "jaxlib_version": getattr(jax.lib, "__version__", ""),
         "platforms": list(platforms),
         "dtype": str(dtype),
         "variant": variant,
         "max_obstacles": max_obstacles,
-        "inputs": [
-            _entry(
-                "reset", "bool", "", "true on the first call: start from init(params, robot, obs)"
-            ),
-            _entry("dt", str(dtype), "s", "control period"),
-            *_schema(flatten("obs", obs), _OBSERVATION_DOC),
-            *_schema(flatten("state", state), _STATE_DOC),
-            *(_schema(flatten("params", params), {}) if variant == "tunable" else []),
-        ],
-        "outputs": _schema(
-            {name: outputs[name] for name in outputs},
-            {**_COMMAND_DOC, **_INFO_DOC, **_STATE_DOC},
-        ),
+        "signature": "state, output = step(input, state)"
+        if variant == "baked"
+        else "state, output = step(input, state, params)",
+        "vectors": layouts,
         "params": params_to_json(params),
         "robot": {
             f.name: np.asarray(getattr(robot, f.name)).tolist() for f in dataclasses.fields(robot)
@@ -261,10 +307,6 @@ def export(
     header["checksum"] = _checksum(header, payload)
     header_bytes = json.dumps(header, sort_keys=True, separators=(",", ":")).encode()
     return MAGIC + struct.pack("<Q", len(header_bytes)) + header_bytes + payload
-
-
-def _entry(name: str, dtype: str, unit: str, frame: str) -> dict:
-    return {"name": name, "shape": [], "dtype": dtype, "unit": unit, "frame": frame}
 
 
 def _checksum(header: Mapping, payload: bytes) -> str:
@@ -286,28 +328,54 @@ def save(path: str | Path, artifact: bytes) -> Path:
 
 
 class LoadedController:
-    """A deserialised artifact: call it with the input dict, get the output dict."""
+    """A deserialised artifact: `state, output = loaded(input, state[, params])`."""
 
     def __init__(self, header: dict, exported):
         self.header = header
+        self.dtype = np.dtype(header["dtype"])
+        self.layouts = header["vectors"]
         self._exported = exported
         self._call = jax.jit(exported.call)
-        self.input_schema = {entry["name"]: entry for entry in header["inputs"]}
-        self.output_schema = {entry["name"]: entry for entry in header["outputs"]}
 
-    def zero_state(self) -> dict[str, np.ndarray]:
-        """State inputs of the right shapes and dtypes (use with reset = True)."""
-        return {
-            name: np.zeros(entry["shape"], entry["dtype"])
-            for name, entry in self.input_schema.items()
-            if name.startswith("state.")
-        }
+    def zero_state(self) -> np.ndarray:
+        """A state vector of the right size (use with reset = True on the first call)."""
+        return np.zeros(self.layouts["state"]["size"], self.dtype)
 
-    def __call__(self, inputs: Mapping[str, jax.Array]) -> dict[str, jax.Array]:
-        missing = sorted(set(self.input_schema) - set(inputs))
-        if missing:
-            raise ConfigError("inputs", missing, "every input of the artifact's schema")
-        return self._call({name: inputs[name] for name in self.input_schema})
+    def pack_input(self, obs: ctl.Observation, dt: float, reset: bool) -> np.ndarray:
+        """The input vector for one call, from an `Observation`."""
+        named = {"reset": reset, "dt": dt} | {f"obs.{k}": v for k, v in obs._asdict().items()}
+        vector = np.zeros(self.layouts["input"]["size"], self.dtype)
+        for field in self.layouts["input"]["fields"]:
+            size = int(np.prod(field["shape"]))
+            vector[field["offset"] : field["offset"] + size] = np.ravel(named[field["name"]])
+        return vector
+
+    def params_vector(self, params: ctl.Params | None = None) -> np.ndarray:
+        """The params vector of a tunable artifact: `params`, or the ones exported."""
+        if "params" not in self.layouts:
+            raise ConfigError("params", "given", "only a tunable artifact takes Params")
+        if params is None:
+            values = self.header["params"]
+            named = {f["name"]: values[f["name"][7:]] for f in self.layouts["params"]["fields"]}
+        else:
+            named = flatten("params", params)
+        return np.asarray(pack(named, self.dtype))
+
+    def unpack_output(self, output) -> dict[str, np.ndarray]:
+        """{"command.wheel_speeds": ..., "info.fault": ...} from an output vector."""
+        return unpack(np.asarray(output), self.layouts["output"])
+
+    def unpack_state(self, state) -> dict[str, np.ndarray]:
+        """{"state.tank_energy": ...} from a state vector (for logging)."""
+        return unpack(np.asarray(state), self.layouts["state"])
+
+    def __call__(self, input_vector, state_vector, params_vector=None):
+        args = (input_vector, state_vector)
+        if "params" in self.layouts:
+            if params_vector is None:
+                raise ConfigError("params_vector", None, "required by a tunable artifact")
+            args += (params_vector,)
+        return self._call(*args)
 
 
 def read_header(data: bytes) -> tuple[dict, bytes]:
@@ -414,7 +482,8 @@ def command(args) -> int:
     header, _ = read_header(path.read_bytes())
     print(
         f"wrote {path} ({path.stat().st_size} bytes): {header['variant']} {header['dtype']} "
-        f"step for {header['platforms']}, {len(header['inputs'])} inputs, "
-        f"{len(header['outputs'])} outputs, jax {header['jax_version']}"
+        f"step for {header['platforms']}, {header['signature']} with "
+        + ", ".join(f"{name} ({v['size']})" for name, v in header["vectors"].items())
+        + f", jax {header['jax_version']}"
     )
     return 0

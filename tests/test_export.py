@@ -65,22 +65,19 @@ def record_trajectory(params, robot, dtype, baked=True):
     return stack([o._asdict() for o in observations]), stack(commands), stack(states)
 
 
-def replay(loaded, observations, extra=None):
+def replay(loaded, observations, params_vector=None):
     """Drive a loaded artifact over a recorded observation log, feeding its own state."""
-    dtype = loaded.header["dtype"]
-    inputs = dict(loaded.zero_state()) | (extra or {})
-    commands, states = [], []
+    state = loaded.zero_state()
+    extra = () if params_vector is None else (params_vector,)
+    wheels, joints, states = [], [], []
     for k in range(STEPS):
-        inputs |= {f"obs.{name}": values[k] for name, values in observations.items()}
-        inputs["reset"] = np.asarray(k == 0)
-        inputs["dt"] = np.asarray(DT, dtype)
-        outputs = jax.device_get(loaded(inputs))
-        inputs |= {n: v for n, v in outputs.items() if n.startswith("state.")}
-        commands.append((outputs["command.wheel_speeds"], outputs["command.joint_speeds"]))
-        states.append({n: v for n, v in outputs.items() if n.startswith("state.")})
-    wheels = np.stack([c[0] for c in commands])
-    joints = np.stack([c[1] for c in commands])
-    return wheels, joints, jax.tree.map(lambda *x: np.stack(x), *states)
+        obs = jaxwbc.Observation(**{name: values[k] for name, values in observations.items()})
+        state, output = loaded(loaded.pack_input(obs, DT, k == 0), state, *extra)
+        named = loaded.unpack_output(output)
+        wheels.append(named["command.wheel_speeds"])
+        joints.append(named["command.joint_speeds"])
+        states.append(loaded.unpack_state(state))
+    return np.stack(wheels), np.stack(joints), jax.tree.map(lambda *x: np.stack(x), *states)
 
 
 @pytest.fixture(scope="module")
@@ -116,15 +113,13 @@ def test_baked_artifact_is_bit_identical_to_the_live_step(recorded, artifacts):
 def test_tunable_artifact_matches_the_live_step_and_retunes(recorded, recorded_tunable, artifacts):
     observations, commands, _ = recorded_tunable
     loaded = export.load(artifacts["tunable"])
-    params_inputs = {k: np.asarray(v) for k, v in export.flatten("params", PARAMS).items()}
-    wheels, joints, _ = replay(loaded, observations, params_inputs)
+    wheels, joints, _ = replay(loaded, observations, loaded.params_vector())
     np.testing.assert_array_equal(joints, commands.joint_speeds)
     np.testing.assert_array_equal(wheels, commands.wheel_speeds)
     # Retuned through the inputs: equals the live step with those gains, no re-export.
     retuned = dataclasses.replace(PARAMS, alpha_a=jnp.asarray(2.0), beta=jnp.asarray(0.8))
     live = record_trajectory(retuned, ROBOT, jnp.float64, baked=False)
-    inputs = {k: np.asarray(v) for k, v in export.flatten("params", retuned).items()}
-    _, joints_retuned, _ = replay(loaded, live[0], inputs)
+    _, joints_retuned, _ = replay(loaded, live[0], loaded.params_vector(retuned))
     np.testing.assert_array_equal(joints_retuned, live[1].joint_speeds)
     assert np.abs(joints_retuned - joints).max() > 0
     # Baked and tunable differ only by XLA's constant folding of the gains: ulps.
