@@ -17,14 +17,14 @@ from __future__ import annotations
 import argparse
 import hashlib
 import json
-import os
 import struct
 import sys
 import time
 
-# jaxlib 0.9-0.10 on CPU is much slower with the fusion emitters on; set before jax starts.
-os.environ.setdefault("XLA_FLAGS", "--xla_cpu_use_fusion_emitters=false")
-
+# No XLA flags on purpose: the fusion-emitter switch jaxwbc sets for MJX makes this
+# small single-instance step slower (measured 546 vs 418 us median), and a real-time loop
+# should run pinned to one core (`taskset -c 1 python ...`: 246 us median here), which
+# spares the cross-thread hand-offs of XLA's tiny kernels.
 import jax
 import numpy as np
 
