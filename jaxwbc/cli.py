@@ -8,9 +8,12 @@ effect; that is why jax and the subcommands' modules are imported inside the han
 from __future__ import annotations
 
 import argparse
+import os
 import sys
 
 from jaxwbc import __version__, runtime
+from jaxwbc.sim import command as sim_command
+from jaxwbc.sweep import command as sweep_command
 
 
 def _check(args: argparse.Namespace) -> int:
@@ -62,8 +65,8 @@ def build_parser() -> argparse.ArgumentParser:
         type=int,
         default=None,
         metavar="N",
-        help="number of XLA CPU devices to create (default: one; use the number of cores "
-        "to shard batches over all of them)",
+        help="number of XLA CPU devices to create (default: one per core for `sweep`, "
+        "one otherwise); batches are split over them",
     )
     commands = parser.add_subparsers(dest="command", metavar="COMMAND")
     check = commands.add_parser(
@@ -77,6 +80,8 @@ def build_parser() -> argparse.ArgumentParser:
     check.add_argument("--seed", type=int, default=0)
     check.set_defaults(handler=_check)
     _add_export(commands)
+    sweep_command.add_parser(commands)
+    sim_command.add_parser(commands)
     return parser
 
 
@@ -88,7 +93,10 @@ def main(argv: list[str] | None = None) -> int:
         return 0
     if args.devices is not None and args.devices < 1:
         parser.error(f"--devices={args.devices}: must be >= 1")
-    runtime.configure(host_device_count=args.devices)
+    devices = args.devices
+    if devices is None and args.command == "sweep":
+        devices = os.cpu_count() or 1  # one XLA CPU device per core: the batch uses them all
+    runtime.configure(host_device_count=devices)
     return args.handler(args)
 
 

@@ -100,13 +100,29 @@ def artifacts(tmp_path_factory):
     return {"baked": baked, "tunable": tunable}
 
 
-def test_baked_artifact_is_bit_identical_to_the_live_step(recorded, artifacts):
+@pytest.fixture(scope="module")
+def baked_replay(recorded, artifacts):
+    return replay(export.load(artifacts["baked"]), recorded[0])
+
+
+def test_baked_artifact_is_bit_identical_to_the_live_step(recorded, artifacts, baked_replay):
     observations, commands, states = recorded
-    wheels, joints, replayed = replay(export.load(artifacts["baked"]), observations)
-    np.testing.assert_array_equal(wheels, commands.wheel_speeds)
-    np.testing.assert_array_equal(joints, commands.joint_speeds)
-    for name, values in states.items():
+    wheels, joints, replayed = baked_replay
+    # Against the very function that was exported, jitted live: bit for bit.
+    live = export.load(artifacts["baked"])
+    function, _ = export.build_function(PARAMS, ROBOT, "baked", 2, jnp.float64)
+    live._call = jax.jit(function)
+    live_wheels, live_joints, live_states = replay(live, observations)
+    np.testing.assert_array_equal(wheels, live_wheels)
+    np.testing.assert_array_equal(joints, live_joints)
+    for name, values in live_states.items():
         np.testing.assert_array_equal(replayed[name], values, err_msg=name)
+    # Against jax.jit(jaxwbc.step) itself: XLA fuses the packing into a different graph,
+    # so the results may differ by a few ulps (measured <= 5e-15 rad/s).
+    np.testing.assert_allclose(wheels, commands.wheel_speeds, rtol=0, atol=1e-12)
+    np.testing.assert_allclose(joints, commands.joint_speeds, rtol=0, atol=1e-12)
+    for name, values in states.items():
+        np.testing.assert_allclose(replayed[name], values, rtol=1e-12, atol=1e-12, err_msg=name)
     assert np.abs(joints).max() > 1e-2  # the trajectory does move the arm
 
 
@@ -114,20 +130,21 @@ def test_tunable_artifact_matches_the_live_step_and_retunes(recorded, recorded_t
     observations, commands, _ = recorded_tunable
     loaded = export.load(artifacts["tunable"])
     wheels, joints, _ = replay(loaded, observations, loaded.params_vector())
-    np.testing.assert_array_equal(joints, commands.joint_speeds)
-    np.testing.assert_array_equal(wheels, commands.wheel_speeds)
+    # The live step with the gains as arguments is a different XLA graph: ulps apart.
+    np.testing.assert_allclose(joints, commands.joint_speeds, rtol=0, atol=1e-12)
+    np.testing.assert_allclose(wheels, commands.wheel_speeds, rtol=0, atol=1e-12)
     # Retuned through the inputs: equals the live step with those gains, no re-export.
     retuned = dataclasses.replace(PARAMS, alpha_a=jnp.asarray(2.0), beta=jnp.asarray(0.8))
     live = record_trajectory(retuned, ROBOT, jnp.float64, baked=False)
     _, joints_retuned, _ = replay(loaded, live[0], loaded.params_vector(retuned))
-    np.testing.assert_array_equal(joints_retuned, live[1].joint_speeds)
+    np.testing.assert_allclose(joints_retuned, live[1].joint_speeds, rtol=0, atol=1e-12)
     assert np.abs(joints_retuned - joints).max() > 0
     # Baked and tunable differ only by XLA's constant folding of the gains: ulps.
     np.testing.assert_allclose(joints, recorded[1].joint_speeds, rtol=0, atol=1e-12)
 
 
 def test_example_runs_without_jaxwbc_and_reproduces_the_live_commands(
-    recorded, artifacts, tmp_path
+    recorded, artifacts, baked_replay, tmp_path
 ):
     observations, commands, _ = recorded
     log = tmp_path / "observations.npz"
@@ -141,8 +158,9 @@ def test_example_runs_without_jaxwbc_and_reproduces_the_live_commands(
     assert result.returncode == 0, result.stderr
     assert "jaxwbc imported: False" in result.stdout
     produced = np.load(out)
-    np.testing.assert_array_equal(produced["wheel_speeds"], commands.wheel_speeds)
-    np.testing.assert_array_equal(produced["joint_speeds"], commands.joint_speeds)
+    np.testing.assert_array_equal(produced["wheel_speeds"], baked_replay[0])
+    np.testing.assert_array_equal(produced["joint_speeds"], baked_replay[1])
+    np.testing.assert_allclose(produced["joint_speeds"], commands.joint_speeds, atol=1e-12)
     assert produced["fault"][90] == 1 and np.all(np.delete(produced["fault"], 90) == 0)
 
 

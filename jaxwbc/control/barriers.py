@@ -92,13 +92,19 @@ def plank_safety(
     a point that got inside the capsule is pushed out rather than deeper in), with
     gradient 2 |d| n; and n = 0 when the obstacle lies exactly on the axis.
 
-    Only the arm columns are decision variables (J_lim of the paper): the base does
-    not swerve because of the plank, which the operator would feel. The base's motion
-    still moves the plank, though, and a row that ignored it would let the base drive
-    the plank into an obstacle. Its contribution is predicted from the last commanded
-    wheel speeds (one control period of lag) and enters the bound like the
-    obstacle's own velocity, i.e. in the arm's view the obstacle moves by -J_c,base w:
+    Which joints act. By default (`params.safety_arm_only = False`) the row has the
+    full point Jacobian, the exact dh/dt:
+        2 |d| n . J_c qdot >= -gamma h + 2 |d| n . v_o,
+    so the QP may slow or steer the base as well as move the arm. The paper uses only
+    the arm columns (J_lim), so that the base does not swerve because of the plank;
+    `safety_arm_only = True` does that, with the base's motion predicted from the last
+    commanded wheel speeds (one control period of lag) and entered in the bound like
+    the obstacle's own velocity (in the arm's view the obstacle moves by -J_c,base w):
         2 |d| n . J_c,arm qdot >= -gamma h + 2 |d| n . (v_o - J_c,base w_prev).
+    Measured in closed loop, the arm-only row fails whenever the base drives the plank
+    towards an obstacle faster than the arm can pull it back: in the `obstacle`
+    scenario the arm saturated every joint, the operator's force reached ~1000 N and d
+    fell to 0.003 m, against 0.3 m asked. Hence the default.
     """
     start = kin.p_world_tool
     end = start + kinematics.mm(kin.R_world_tool, robot.plank_length * robot.plank_axis_tool)
@@ -111,10 +117,14 @@ def plank_safety(
         d = norm - robot.plank_half_width
         h = d * jnp.abs(d) - params.safety_distance**2
         J_c = kinematics.offset_point_jacobian(kin.jacobian, closest - start)
-        base_velocity = kinematics.mm(J_c[:, :2], wheel_speeds_prev)
         gain = 2 * jnp.abs(d)
-        normal = gain * kinematics.mm(n, kinematics.arm_only(J_c))
-        lower = -params.gain_safety * h + gain * jnp.dot(n, velocity - base_velocity)
+        if params.safety_arm_only:  # static: the paper's J_lim, base motion as drift
+            base_velocity = kinematics.mm(J_c[:, :2], wheel_speeds_prev)
+            normal = gain * kinematics.mm(n, kinematics.arm_only(J_c))
+            lower = -params.gain_safety * h + gain * jnp.dot(n, velocity - base_velocity)
+        else:
+            normal = gain * kinematics.mm(n, J_c)
+            lower = -params.gain_safety * h + gain * jnp.dot(n, velocity)
         return normal, lower, h, d
 
     normal, lower, h, distance = jax.vmap(one)(obstacles, obstacle_velocities)

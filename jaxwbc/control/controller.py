@@ -90,6 +90,9 @@ class Params:
             also the metric of the pseudo-inverse that shares motion between them.
         enable_safety, enable_inner_cylinder, enable_outer_cylinder,
         enable_joint_limits: static bools; a disabled task's rows are masked.
+        safety_arm_only: static bool: the paper's arm-only safety row instead of the
+            full-Jacobian one (see `barriers.plank_safety` for why that is not the
+            default).
     """
 
     mass_default: jax.Array
@@ -125,6 +128,7 @@ class Params:
     enable_inner_cylinder: bool = _static(True)
     enable_outer_cylinder: bool = _static(True)
     enable_joint_limits: bool = _static(True)
+    safety_arm_only: bool = _static(False)
 
     @classmethod
     def default(cls, dtype=None, **overrides) -> Params:

@@ -1,0 +1,144 @@
+"""`jaxwbc simulate`: one scenario, the paper's defaults vs the fixed admittance.
+
+Imports nothing heavier than argparse at import time: the CLI sets XLA flags before jax
+starts, so jax and the simulation modules are imported inside the handler.
+"""
+
+from __future__ import annotations
+
+import argparse
+
+LABELS = ("variable", "fixed")
+
+
+def add_parser(commands) -> None:
+    """Register `simulate` on the CLI's subparsers."""
+    parser = commands.add_parser(
+        "simulate",
+        help="closed-loop simulation of a scenario: default vs fixed admittance",
+        description="Run a scenario (a TOML file, or a built-in name: corridor, obstacle, "
+        "outreach, straight; default corridor) with the paper's default parameters and "
+        "with the fixed admittance (M_f = 4 kg, D_f = 20 N s/m) side by side; print the "
+        "metrics and write timeseries.npz, metrics.json and PNG figures to --out.",
+    )
+    parser.add_argument("scenario", nargs="?", default="corridor", metavar="SCENARIO")
+    parser.add_argument("--plant", choices=("mjx", "kinematic"), default="mjx")
+    parser.add_argument("--out", default="simulate-out", metavar="DIR")
+    parser.add_argument(
+        "--seed", type=int, default=None, help="randomise the operator with this seed"
+    )
+    parser.add_argument("--no-plots", action="store_true", help="skip the PNG figures")
+    parser.set_defaults(handler=run)
+
+
+def _pieces(n_log: int, target: int = 20) -> int:
+    """The largest divisor of n_log that is at most `target` (one compile per piece size)."""
+    return max(d for d in range(1, min(target, n_log) + 1) if n_log % d == 0)
+
+
+def run(args: argparse.Namespace) -> int:
+    import json
+    import time
+    from pathlib import Path
+
+    import jax
+
+    jax.config.update("jax_enable_x64", True)
+    import dataclasses
+
+    import jax.numpy as jnp
+    import numpy as np
+    from tqdm import tqdm
+
+    import jaxwbc
+    from jaxwbc.sim import rollout as rollout_lib
+    from jaxwbc.sim import scenario as scenario_lib
+
+    scenario = scenario_lib.load(args.scenario)
+    robot = jaxwbc.Robot.mir100_ur10e()
+    plant = rollout_lib.make_plant(args.plant, robot)
+    params = jaxwbc.Params.default()
+    fixed = dataclasses.replace(params, alpha_a=jnp.asarray(0.0), alpha_d=jnp.asarray(0.0))
+    batch = jax.tree.map(lambda a, b: jnp.stack([a, b]), params, fixed)
+    key = None if args.seed is None else jax.random.key(args.seed)
+
+    pieces = _pieces(scenario.n_log)
+    per_piece = scenario.n_log // pieces
+    start = jax.jit(jax.vmap(lambda p: rollout_lib.start(scenario, p, plant, key, robot)))
+    advance = jax.jit(
+        jax.vmap(
+            lambda p, c: rollout_lib.advance(scenario, p, plant, c, per_piece, robot),
+        )
+    )
+    finish = jax.jit(jax.vmap(lambda c: rollout_lib.finish(scenario, c)))
+
+    print(
+        f"simulate {scenario.name}: {scenario.duration:.1f} s at {1 / scenario.dt:.0f} Hz, "
+        f"{args.plant} plant, default vs fixed admittance (first piece compiles)"
+    )
+    began = time.perf_counter()
+    carry = start(batch)
+    logs = []
+    with tqdm(total=scenario.n_steps, unit="step", unit_scale=True) as bar:
+        for _ in range(pieces):
+            carry, log = advance(batch, carry)
+            jax.block_until_ready(log)
+            logs.append(log)
+            bar.update(per_piece * scenario.log_every)
+    metrics = finish(carry)
+    log = jax.tree.map(lambda *parts: np.concatenate(parts, axis=1), *logs)
+    elapsed = time.perf_counter() - began
+
+    table = {
+        label: {name: np.asarray(value[i]).tolist() for name, value in metrics._asdict().items()}
+        for i, label in enumerate(LABELS)
+    }
+    _print_table(table)
+    effort = table["variable"]["effort_mean"] / table["fixed"]["effort_mean"]
+    print(f"effort ratio variable / fixed (mean |F_h|): {effort:.4f}   ({elapsed:.1f} s)")
+
+    out = Path(args.out)
+    out.mkdir(parents=True, exist_ok=True)
+    arrays = {
+        f"{label}/{name}": np.asarray(value[i])
+        for name, value in log._asdict().items()
+        for i, label in enumerate(LABELS)
+    }
+    arrays["obstacles"] = np.asarray(scenario.obstacles)[np.asarray(scenario.obstacle_mask)]
+    np.savez_compressed(out / "timeseries.npz", **arrays)
+    summary = {
+        "scenario": scenario.name,
+        "plant": args.plant,
+        "duration_s": scenario.duration,
+        "dt_s": scenario.dt,
+        "seed": args.seed,
+        "effort_ratio_variable_over_fixed": effort,
+        "metrics": table,
+    }
+    (out / "metrics.json").write_text(json.dumps(summary, indent=2, default=_json_number))
+    if not args.no_plots:
+        from jaxwbc.sim import plots
+
+        written = plots.write_all(out, arrays, params, scenario)
+        print("wrote", ", ".join(str(p) for p in written))
+    print(f"wrote {out / 'timeseries.npz'}, {out / 'metrics.json'}")
+    return 0
+
+
+def _json_number(value):
+    return float(value)
+
+
+def _format(value) -> str:
+    if isinstance(value, list):
+        return "[" + " ".join(f"{v:.3g}" for v in value) + "]"
+    return f"{value:.4g}"
+
+
+def _print_table(table: dict) -> None:
+    names = list(next(iter(table.values())))
+    width = max(len(n) for n in names)
+    print(f"{'metric':<{width}}  {'variable':>28}  {'fixed':>28}")
+    for name in names:
+        cells = [_format(table[label][name]) for label in LABELS]
+        print(f"{name:<{width}}  {cells[0]:>28}  {cells[1]:>28}")

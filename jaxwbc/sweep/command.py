@@ -1,0 +1,42 @@
+"""`jaxwbc sweep`: a vectorised parameter sweep (imports only argparse at import time)."""
+
+from __future__ import annotations
+
+import argparse
+
+
+def add_parser(commands) -> None:
+    parser = commands.add_parser(
+        "sweep",
+        help="run thousands of Params settings over a scenario, in vmapped chunks",
+        description="Run a sweep spec (TOML; default: the corridor over alpha_a, alpha_d, "
+        "beta, eta, 1024 settings) in chunks of vmapped rollouts; write results.csv (one "
+        "row per setting), summary.json (best per metric, Pareto front of effort vs "
+        "safety margin) and plots/ to --out. --resume finishes an interrupted sweep.",
+    )
+    parser.add_argument("spec", nargs="?", default=None, metavar="SPEC.toml")
+    parser.add_argument("--out", default="sweep-out", metavar="DIR")
+    parser.add_argument("--resume", action="store_true")
+    parser.add_argument("--no-progress", action="store_true")
+    parser.set_defaults(handler=run)
+
+
+def run(args: argparse.Namespace) -> int:
+    import jax
+
+    jax.config.update("jax_enable_x64", True)
+    import json
+
+    from jaxwbc.sweep import run as run_lib
+    from jaxwbc.sweep import spec as spec_lib
+
+    spec = spec_lib.load(args.spec)
+    table = run_lib.run(spec, args.out, resume=args.resume, progress=not args.no_progress)
+    summary = json.loads((table.parent / "summary.json").read_text())
+    print(
+        f"wrote {table} ({spec.settings} settings); {summary['passive_and_safe']} passive and safe"
+    )
+    front = summary["pareto_effort_vs_distance"]
+    for point in front[:5]:
+        print("  pareto:", ", ".join(f"{k}={v:.4g}" for k, v in point.items() if k != "setting"))
+    return 0
