@@ -81,6 +81,7 @@ def build_parser() -> argparse.ArgumentParser:
     check.set_defaults(handler=_check)
     _add_export(commands)
     sweep_command.add_parser(commands)
+    sweep_command.add_tune_parser(commands)
     sim_command.add_parser(commands)
     return parser
 

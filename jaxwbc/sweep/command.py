@@ -21,6 +21,44 @@ def add_parser(commands) -> None:
     parser.set_defaults(handler=run)
 
 
+def add_tune_parser(commands) -> None:
+    parser = commands.add_parser(
+        "tune",
+        help="tune the adaptation gains by gradient through the closed loop (optax)",
+        description="Minimise operator effort + tracking error (with smooth penalties for "
+        "tank depletion, CBF violations and QP faults) over a batch of operator "
+        "randomisations, by gradient through the whole closed loop; checkpoints every "
+        "step (--resume continues); writes tuned_params.json, report.json (held-out "
+        "comparison) and loss.png to --out. See jaxwbc/sweep/tune.py for the spec.",
+    )
+    parser.add_argument("spec", nargs="?", default=None, metavar="SPEC.toml")
+    parser.add_argument("--out", default="tune-out", metavar="DIR")
+    parser.add_argument("--resume", action="store_true")
+    parser.add_argument("--sweep", metavar="DIR", help="a finished sweep to compare with")
+    parser.add_argument("--no-progress", action="store_true")
+    parser.set_defaults(handler=run_tune)
+
+
+def run_tune(args: argparse.Namespace) -> int:
+    import jax
+
+    jax.config.update("jax_enable_x64", True)
+    from jaxwbc.sweep import tune
+
+    spec = tune.load(args.spec)
+    report = tune.tune(
+        spec, args.out, resume=args.resume, sweep=args.sweep, progress=not args.no_progress
+    )
+    print(f"loss {report['loss'][0]:.4g} -> {report['loss'][-1]:.4g} over {spec.steps} steps")
+    print("tuned:", ", ".join(f"{k}={v:.4g}" for k, v in report["tuned"].items()))
+    for name, metrics in report["held_out"].items():
+        effort, tank = metrics["effort_mean"], metrics["tank_min"]
+        print(f"held out, {name}: loss {metrics['loss']:.4g}, effort {effort:.4g} N, "
+              f"tank min {tank:.3g} J")  # fmt: skip
+    print(f"wrote {args.out}/tuned_params.json (use: jaxwbc export --params ...)")
+    return 0
+
+
 def run(args: argparse.Namespace) -> int:
     import jax
 

@@ -1,0 +1,122 @@
+"""Gradient tuning: the loss's gradient against central finite differences, valid
+settings by construction, and resuming an interrupted tuning to the same result."""
+
+from __future__ import annotations
+
+import dataclasses
+
+import jax
+import jax.numpy as jnp
+import numpy as np
+import pytest
+
+from jaxwbc import ConfigError
+from jaxwbc.sweep import tune as tune_lib
+
+SPEC = tune_lib.from_dict(
+    {"scenario": "straight", "duration": 1.2, "steps": 4, "randomisations": 2,
+     "held_out": 2, "learning_rate": 0.2, "seed": 1}
+)  # fmt: skip
+GAINS = ("alpha_a", "alpha_d", "beta", "eta")
+SHORT_CARRY = """
+name = "short"
+duration = 1.6
+[operator]
+waypoints = [[4.05, 0.0]]
+pauses = [0.6]
+speed = 0.6
+start_delay = 0.1
+"""
+
+
+def test_loss_gradient_matches_central_differences_for_every_gain():
+    from jaxwbc import Params
+
+    base = Params.default()
+    keys = tune_lib._keys(SPEC, 0, 0, SPEC.randomisations)
+
+    def loss_of_gains(gains):  # effort + tracking, directly in the gains
+        params = dataclasses.replace(base, **{n: gains[i] for i, n in enumerate(GAINS)})
+        losses, _ = jax.vmap(lambda key: _one(params, key))(keys)
+        return jnp.mean(losses)
+
+    from jaxwbc.sim import rollout as rollout_lib
+    from jaxwbc.sim import scenario as scenario_lib
+
+    # A short push and stop, so that both intentions (and so all four gains) occur.
+    scenario = scenario_lib.loads(SHORT_CARRY)
+    plant = rollout_lib.make_plant("kinematic")
+
+    def _one(params, key):
+        metrics = rollout_lib.rollout(scenario, params, plant, key, checkpoint=True)[0]
+        return metrics.effort_mean + 10.0 * metrics.tracking_error_rms, None
+
+    # A setting where the intention switch does not flip inside the difference step.
+    gains = jnp.array([6.0, 15.0, 0.4, 0.3])
+    gradient = np.asarray(jax.jit(jax.grad(loss_of_gains))(gains))
+    value = jax.jit(loss_of_gains)
+    for i, name in enumerate(GAINS):
+        h = 1e-4 * max(1.0, float(gains[i]))
+        step = jnp.zeros(4).at[i].set(h)
+        central = (float(value(gains + step)) - float(value(gains - step))) / (2 * h)
+        assert abs(gradient[i]) > 1e-6, (name, gradient)  # the gain does act on the loss
+        np.testing.assert_allclose(gradient[i], central, rtol=1e-3, err_msg=name)
+
+
+def test_reparameterisation_round_trips_and_keeps_every_setting_valid():
+    spec = tune_lib.from_dict({"tune": ["beta", "eta", "inner_radius", "outer_radius"]})
+    from jaxwbc import Params
+
+    base = Params.default()
+    z = tune_lib.to_unconstrained(spec, base)
+    back = tune_lib.from_unconstrained(spec, jnp.asarray(z), base)
+    for name in spec.tune:
+        np.testing.assert_allclose(
+            float(getattr(back, name)), float(getattr(base, name)), rtol=1e-12
+        )
+    for z in np.random.default_rng(0).normal(scale=8.0, size=(50, 4)):
+        params = tune_lib.from_unconstrained(spec, jnp.asarray(z), base)
+        params.validate()  # beta in (0, 1), eta > 0, R1 < R2 whatever z is
+        assert float(params.outer_radius) > float(params.inner_radius)
+
+
+@pytest.mark.parametrize(
+    ("data", "key"),
+    [({"tune": ["mass_default"]}, "tune"), ({"tune": []}, "tune"), ({"steps": 0}, "steps"),
+     ({"weights": {"comfort": 1.0}}, "weights.comfort"), ({"optimizer": "lbfgs"}, "optimizer"),
+     ({"learning_rate": -1.0}, "learning_rate"), ({"colour": 1}, "colour")],
+)  # fmt: skip
+def test_bad_tuning_specs_name_the_key(data, key):
+    with pytest.raises(ConfigError, match=key):
+        tune_lib.from_dict(data)
+
+
+def test_an_interrupted_tuning_resumes_to_the_same_gains(tmp_path, monkeypatch):
+    whole = tune_lib.tune(SPEC, tmp_path / "whole", progress=False)
+    assert whole["loss"][-1] < whole["loss"][0]  # it does descend
+    saves = []
+    original = tune_lib._save_checkpoint
+
+    def dying_save(*args):
+        original(*args)
+        saves.append(1)
+        if len(saves) == 2:
+            raise KeyboardInterrupt
+
+    monkeypatch.setattr(tune_lib, "_save_checkpoint", dying_save)
+    with pytest.raises(KeyboardInterrupt):
+        tune_lib.tune(SPEC, tmp_path / "cut", progress=False)
+    monkeypatch.setattr(tune_lib, "_save_checkpoint", original)
+    resumed = tune_lib.tune(SPEC, tmp_path / "cut", resume=True, progress=False)
+    np.testing.assert_allclose(resumed["loss"], whole["loss"], rtol=1e-12)
+    for name in SPEC.tune:
+        np.testing.assert_allclose(resumed["tuned"][name], whole["tuned"][name], rtol=1e-12)
+    assert set(whole["held_out"]) == {"paper_defaults", "tuned"}
+    assert (tmp_path / "whole" / "tuned_params.json").exists()
+
+
+def test_the_shipped_tuning_spec_loads():
+    from pathlib import Path
+
+    spec = tune_lib.load(Path(__file__).resolve().parents[1] / "sweeps" / "tune_effort.toml")
+    assert spec.tune == GAINS and spec.steps == 30 and dict(spec.weights)["tracking"] == 10.0
