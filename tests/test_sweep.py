@@ -169,9 +169,23 @@ def test_kill_9_then_resume_from_the_command_line(uninterrupted, tmp_path):
         np.testing.assert_allclose(got[name], want[name], rtol=1e-9, atol=1e-12, err_msg=name)
 
 
+def test_a_2d_grid_sweep_writes_a_heat_map(tmp_path):
+    spec = spec_lib.loads(
+        'scenario = "straight"\nduration = 0.2\ndesign = "grid"\nchunk = 4\n'
+        "[vary.alpha_a]\nvalues = [0.0, 10.0]\n[vary.beta]\nvalues = [0.2, 0.8]\n"
+    )
+    table = run_lib.run(spec, tmp_path, progress=False)
+    assert len(table.read_text().strip().splitlines()) == 1 + 4
+    assert (tmp_path / "plots" / "heatmap.png").stat().st_size > 0
+
+
 def test_shipped_specs_load_and_the_paper_one_is_the_default():
     folder = Path(__file__).resolve().parents[1] / "sweeps"
-    specs = {path.stem: spec_lib.load(path) for path in folder.glob("*.toml")}
+    specs = {  # tune_*.toml are tuning specs (tests/test_tune.py)
+        path.stem: spec_lib.load(path)
+        for path in folder.glob("*.toml")
+        if not path.stem.startswith("tune_")
+    }
     assert {"paper_gains", "workspace_grid"} <= set(specs)
     assert specs["paper_gains"].to_json() == spec_lib.load(None).to_json()
     assert specs["workspace_grid"].settings == 32

@@ -182,7 +182,7 @@ def _assemble(spec: Spec, out: Path, params, n_chunks: int) -> Path:
     eps = np.asarray(params.tank_energy_min)
     summary = summarise(varied, metrics, eps)
     _atomic_write(out / "summary.json", json.dumps(summary, indent=2).encode())
-    _plots(out / "plots", varied, metrics)
+    _plots(out / "plots", varied, metrics, grid=spec.design == "grid")
     return table
 
 
@@ -228,7 +228,7 @@ def summarise(varied: dict, metrics: dict, eps: np.ndarray) -> dict:
     }
 
 
-def _plots(folder: Path, varied: dict, metrics: dict) -> None:
+def _plots(folder: Path, varied: dict, metrics: dict, grid: bool = False) -> None:
     import matplotlib
 
     matplotlib.use("Agg")
@@ -244,4 +244,18 @@ def _plots(folder: Path, varied: dict, metrics: dict) -> None:
             ax.set_xlabel(field)
             ax.set_ylabel(name)
         fig.savefig(folder / f"{field}.png", dpi=90)
+        plt.close(fig)
+    if grid and len(varied) == 2:  # a 2-D grid: heat maps of the main metrics
+        (x_name, x), (y_name, y) = varied.items()
+        xs, ys = np.unique(x), np.unique(y)
+        fig, axes = plt.subplots(1, 3, figsize=(14, 4), constrained_layout=True)
+        for ax, name in zip(axes, ("effort_mean", "distance_min", "tank_min"), strict=True):
+            image = np.full((ys.size, xs.size), np.nan)
+            image[np.searchsorted(ys, y), np.searchsorted(xs, x)] = metrics[name]
+            shown_image = ax.imshow(image, origin="lower", aspect="auto",
+                                    extent=(xs[0], xs[-1], ys[0], ys[-1]))  # fmt: skip
+            fig.colorbar(shown_image, ax=ax, label=name)
+            ax.set_xlabel(x_name)
+            ax.set_ylabel(y_name)
+        fig.savefig(folder / "heatmap.png", dpi=90)
         plt.close(fig)
