@@ -66,10 +66,11 @@ def sweep_rate(plant: str, settings: int, duration: float) -> tuple[float, float
         total = time.perf_counter() - began
     finally:
         shutil.rmtree(folder, ignore_errors=True)
+    # The warm-up compiled the chunk function; the sweep reused it (cached per process).
     simulated = settings * duration
     per_chunk = total / max(1, -(-settings // chunk))
     compile_s = max(first - per_chunk, 0.0)
-    return simulated / total, simulated / max(total - compile_s, 1e-9), compile_s
+    return simulated / (total + compile_s), simulated / total, compile_s
 
 
 def baseline_rate(steps: int) -> float:
@@ -133,7 +134,7 @@ def main() -> None:
     parser.add_argument("--quick", action="store_true")
     args = parser.parse_args()
     if args.quick:
-        args.settings, args.duration, args.mjx_settings, args.mjx_duration = 256, 4.0, 128, 2.0
+        args.settings, args.duration, args.mjx_settings, args.mjx_duration = 256, 4.0, 512, 1.0
         args.baseline_steps, args.gradient_duration = 500, 1.0
 
     print(f"{len(jax.devices())} XLA CPU devices; peak memory so far {peak_memory_gib():.2f} GiB")
@@ -153,10 +154,11 @@ def main() -> None:
               f"{compile_s:.0f} | {steady / base:.1f}x | {memory:.2f} |")  # fmt: skip
     cores = os.cpu_count()
     print(f"| baseline (MuJoCo C + NumPy/OSQP, {cores} processes) | | {base:.2f} | | | 1.0x | |")
-    default_minutes = 1024 * 23.0 / rows[0][3] / 60
-    mjx_minutes = 1024 * 23.0 / rows[1][4] / 60
-    print(f"\ndefault sweep (1024 x 23 s): {default_minutes:.1f} min with the kinematic plant, "
-          f"{mjx_minutes:.1f} min (plus compile) with MJX")  # fmt: skip
+    # extrapolated from the steady rate of each measured sweep, plus its compile
+    default_minutes = (1024 * 23.0 / rows[0][4] + rows[0][5]) / 60
+    mjx_minutes = (1024 * 23.0 / rows[1][4] + rows[1][5]) / 60
+    print(f"\ndefault sweep (1024 x 23 s), extrapolated: {default_minutes:.1f} min with the "
+          f"kinematic plant, {mjx_minutes:.1f} min with MJX (compile included)")  # fmt: skip
     print(f"tuning step / forward rollout (batch {args.gradient_batch} x "
           f"{args.gradient_duration:g} s, corridor, kinematic): {gradient:.2f} s / "
           f"{forward:.2f} s = {gradient / forward:.2f}x; "

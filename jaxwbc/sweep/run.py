@@ -18,6 +18,7 @@ which are dropped), so one compiled function serves every chunk.
 from __future__ import annotations
 
 import csv
+import functools
 import json
 import math
 import os
@@ -48,25 +49,36 @@ def _metric_columns(metrics) -> dict[str, np.ndarray]:
 
 
 def _evaluator(spec: Spec, devices):
-    """The compiled chunk function: Params batch (chunk,) -> Metrics batch (chunk,)."""
+    """The compiled chunk function: Params batch (chunk,) -> Metrics batch (chunk,).
+
+    Cached on what it depends on, so a resumed or repeated sweep in the same process
+    reuses the compiled function instead of compiling again.
+    """
+    return _cached_evaluator(
+        spec.scenario, spec.plant, spec.duration, spec.randomisations, tuple(devices)
+    )
+
+
+@functools.cache
+def _cached_evaluator(scenario_name, plant_name, duration, randomisations, devices):
     import jax
     import jax.numpy as jnp
 
     from jaxwbc.sim import rollout as rollout_lib
     from jaxwbc.sim import scenario as scenario_lib
 
-    scenario = scenario_lib.load(spec.scenario)
-    if spec.duration is not None:
-        scenario = scenario.replace(duration=spec.duration)
-    plant = rollout_lib.make_plant(spec.plant)
+    scenario = scenario_lib.load(scenario_name)
+    if duration is not None:
+        scenario = scenario.replace(duration=duration)
+    plant = rollout_lib.make_plant(plant_name)
 
     def one(params, keys):
-        if spec.randomisations == 1:
+        if randomisations == 1:
             return rollout_lib.rollout(scenario, params, plant)[0]
         metrics = jax.vmap(lambda key: rollout_lib.rollout(scenario, params, plant, key)[0])(keys)
         return jax.tree.map(lambda x: jnp.mean(x, axis=0), metrics)
 
-    return rollout_lib.batched(one, devices), scenario
+    return rollout_lib.batched(one, list(devices)), scenario
 
 
 def _keys(spec: Spec, indices: np.ndarray):
