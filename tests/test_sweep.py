@@ -148,8 +148,9 @@ def test_kill_9_then_resume_from_the_command_line(uninterrupted, tmp_path):
     spec_file = tmp_path / "tiny.toml"
     spec_file.write_text(TINY)
     out = tmp_path / "out"
-    command = [sys.executable, "-m", "jaxwbc.cli", "sweep", str(spec_file), "--out", str(out),
-               "--no-progress"]  # fmt: skip
+    # Two forced host devices: the chunks are split over them (shard_map) in a subprocess.
+    command = [sys.executable, "-m", "jaxwbc.cli", "--devices", "2", "sweep",
+               str(spec_file), "--out", str(out), "--no-progress"]  # fmt: skip
     process = subprocess.Popen(command, stdout=subprocess.DEVNULL, stderr=subprocess.DEVNULL)
     deadline = time.time() + 240
     while time.time() < deadline and not (out / "chunks" / "chunk_00000.npz").exists():
