@@ -279,6 +279,22 @@ class _quiet_stdout:
         os.close(self.saved)
 
 
+def scenario_numpy(scenario) -> dict:
+    """What the baseline worker needs of a `Scenario`, as NumPy values (picklable)."""
+    return {
+        "base_pose": np.asarray(scenario.base_pose),
+        "q_arm": np.asarray(scenario.q_arm),
+        "waypoints": np.asarray(scenario.operator.waypoints),
+        "pauses": np.asarray(scenario.operator.pauses),
+        "speed": float(scenario.operator.speed),
+        "start_delay": float(scenario.operator.start_delay),
+        "stiffness": np.asarray(scenario.operator.stiffness),
+        "damping": np.asarray(scenario.operator.damping),
+        "obstacles": np.asarray(scenario.obstacles),
+        "mask": np.asarray(scenario.obstacle_mask),
+    }
+
+
 def baseline_worker(job):
     """Closed loop in native MuJoCo + NumPy/OSQP for `steps` control steps; returns s."""
     steps, (params, flags, rb), scenario_np, pinv_threshold = job
@@ -372,18 +388,7 @@ def main() -> None:
     robot = jaxwbc.Robot.mir100_ur10e()
     params = jaxwbc.Params.default()
     scenario = scenario_lib.builtin("corridor")
-    scenario_np = {
-        "base_pose": np.asarray(scenario.base_pose),
-        "q_arm": np.asarray(scenario.q_arm),
-        "waypoints": np.asarray(scenario.operator.waypoints),
-        "pauses": np.asarray(scenario.operator.pauses),
-        "speed": float(scenario.operator.speed),
-        "start_delay": float(scenario.operator.start_delay),
-        "stiffness": np.asarray(scenario.operator.stiffness),
-        "damping": np.asarray(scenario.operator.damping),
-        "obstacles": np.asarray(scenario.obstacles),
-        "mask": np.asarray(scenario.obstacle_mask),
-    }
+    scenario_np = scenario_numpy(scenario)
 
     # 1. like for like: the NumPy/OSQP controller vs jaxwbc.step on a recorded trajectory
     recorded = scenario.replace(duration=4.0, log_every=1)

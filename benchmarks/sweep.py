@@ -32,7 +32,6 @@ runtime.configure(host_device_count=os.cpu_count() or 1)
 
 import jax  # noqa: E402
 import jax.numpy as jnp  # noqa: E402
-import numpy as np  # noqa: E402
 
 jax.config.update("jax_enable_x64", True)
 
@@ -75,23 +74,13 @@ def sweep_rate(plant: str, settings: int, duration: float) -> tuple[float, float
 
 def baseline_rate(steps: int) -> float:
     """Native MuJoCo + NumPy/OSQP: settings x sim-s per wall-s on all cores."""
-    from rollout import _quiet_worker, numpy_inputs
+    from rollout import _quiet_worker, numpy_inputs, scenario_numpy
 
     import jaxwbc
     from jaxwbc.control import kinematics
     from jaxwbc.sim import scenario as scenario_lib
 
-    scenario = scenario_lib.builtin("corridor")
-    scenario_np = {
-        "base_pose": np.asarray(scenario.base_pose), "q_arm": np.asarray(scenario.q_arm),
-        "waypoints": np.asarray(scenario.operator.waypoints),
-        "pauses": np.asarray(scenario.operator.pauses),
-        "speed": float(scenario.operator.speed),
-        "start_delay": float(scenario.operator.start_delay),
-        "stiffness": np.asarray(scenario.operator.stiffness),
-        "damping": np.asarray(scenario.operator.damping),
-        "obstacles": np.asarray(scenario.obstacles), "mask": np.asarray(scenario.obstacle_mask),
-    }  # fmt: skip
+    scenario_np = scenario_numpy(scenario_lib.builtin("corridor"))
     inputs = numpy_inputs(jaxwbc.Params.default(), jaxwbc.Robot.mir100_ur10e())
     cores = os.cpu_count() or 1
     jobs = [(steps, inputs, scenario_np, kinematics.PINV_THRESHOLD)] * cores
