@@ -39,6 +39,7 @@ import jax.numpy as jnp
 import numpy as np
 
 from jaxwbc.control import admittance, barriers, kinematics, qp, tank
+from jaxwbc.control.pytree import as_dtype, static_field
 from jaxwbc.control.robot import Robot
 from jaxwbc.errors import ConfigError
 
@@ -51,10 +52,6 @@ FAULT_QP = 2
 QP_OPTIONS = qp.Options(max_iter=60)
 
 _LINEAR, _ANGULAR = slice(0, 3), slice(3, 6)
-
-
-def _static(default=False):
-    return dataclasses.field(default=default, metadata={"static": True})
 
 
 @jax.tree_util.register_dataclass
@@ -124,11 +121,11 @@ class Params:
     joint_speed_max: jax.Array
     wheel_speed_max: jax.Array
     qdot_weight: jax.Array
-    enable_safety: bool = _static(True)
-    enable_inner_cylinder: bool = _static(True)
-    enable_outer_cylinder: bool = _static(True)
-    enable_joint_limits: bool = _static(True)
-    safety_arm_only: bool = _static(False)
+    enable_safety: bool = static_field(True)
+    enable_inner_cylinder: bool = static_field(True)
+    enable_outer_cylinder: bool = static_field(True)
+    enable_joint_limits: bool = static_field(True)
+    safety_arm_only: bool = static_field(False)
 
     @classmethod
     def default(cls, dtype=None, **overrides) -> Params:
@@ -194,8 +191,7 @@ class Params:
             name = sorted(unknown)[0]
             raise ConfigError(f"Params.{name}", overrides[name], "not a field of Params")
         arrays = {
-            name: jnp.asarray(np.asarray(overrides.get(name, value), np.float64), dtype)
-            for name, value in values.items()
+            name: as_dtype(overrides.get(name, value), dtype) for name, value in values.items()
         }
         return cls(**arrays, **{k: v for k, v in overrides.items() if k in flags}).validate()
 
@@ -304,15 +300,14 @@ class Observation(NamedTuple):
             velocities[:count] = np.asarray(obstacle_velocities, np.float64)
         mask = np.zeros(max_obstacles, bool)
         mask[:count] = True if obstacle_mask is None else np.asarray(obstacle_mask, bool)
-        as_array = lambda x: jnp.asarray(np.asarray(x, np.float64), dtype)  # noqa: E731
         return cls(
-            wrench=as_array(wrench),
-            base_pose=as_array(base_pose),
-            q_arm=as_array(q_arm),
-            obstacles=as_array(padded),
-            obstacle_velocities=as_array(velocities),
+            wrench=as_dtype(wrench, dtype),
+            base_pose=as_dtype(base_pose, dtype),
+            q_arm=as_dtype(q_arm, dtype),
+            obstacles=as_dtype(padded, dtype),
+            obstacle_velocities=as_dtype(velocities, dtype),
             obstacle_mask=jnp.asarray(mask),
-            time=as_array(time),
+            time=as_dtype(time, dtype),
         )
 
 

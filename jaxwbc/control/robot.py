@@ -19,11 +19,13 @@ Every length is in metres, every angle in radians.
 from __future__ import annotations
 
 import dataclasses
+import functools
 
 import jax
 import jax.numpy as jnp
 import numpy as np
 
+from jaxwbc.control.pytree import as_dtype
 from jaxwbc.errors import ConfigError
 
 
@@ -85,7 +87,7 @@ class Robot:
         - IO-SFL offset b = 0.3 m: a typical choice of the order of half the base length.
         """
         dtype = dtype or jnp.result_type(float)
-        as_array = lambda value: jnp.asarray(np.asarray(value, dtype=np.float64), dtype=dtype)  # noqa: E731
+        as_array = functools.partial(as_dtype, dtype=dtype)
         return cls(
             dh_d=as_array([0.1807, 0.0, 0.0, 0.17415, 0.11985, 0.11655]),
             dh_a=as_array([0.0, -0.6127, -0.57155, 0.0, 0.0, 0.0]),

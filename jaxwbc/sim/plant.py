@@ -39,6 +39,7 @@ import jax
 import jax.numpy as jnp
 
 from jaxwbc.control import kinematics
+from jaxwbc.control.pytree import static_field
 from jaxwbc.control.robot import Robot
 
 GRAVITY = 9.81
@@ -118,10 +119,6 @@ class MjxState(NamedTuple):
     reference: jax.Array  # (9,) integrated command: base (x, y, theta), arm joints
 
 
-def _static(default=None):
-    return dataclasses.field(default=default, metadata={"static": True})
-
-
 @jax.tree_util.register_dataclass
 @dataclasses.dataclass(frozen=True)
 class MjxPlant:
@@ -140,12 +137,12 @@ class MjxPlant:
     robot: Robot
     plank_mass: jax.Array
     plank_com_tool: jax.Array
-    plank_body: int = _static(0)
-    tool_site: int = _static(0)
-    end_site: int = _static(0)
-    force_adr: int = _static(0)
-    torque_adr: int = _static(0)
-    timestep: float = _static(0.002)
+    plank_body: int = static_field(0)
+    tool_site: int = static_field(0)
+    end_site: int = static_field(0)
+    force_adr: int = static_field(0)
+    torque_adr: int = static_field(0)
+    timestep: float = static_field(0.002)
 
     @classmethod
     def create(cls, robot: Robot | None = None, mj_model=None) -> MjxPlant:

@@ -35,6 +35,7 @@ File format (every key optional unless marked; units SI):
 from __future__ import annotations
 
 import dataclasses
+import functools
 import importlib.resources
 import math
 import tomllib
@@ -44,6 +45,7 @@ import jax
 import jax.numpy as jnp
 import numpy as np
 
+from jaxwbc.control.pytree import as_dtype, static_field
 from jaxwbc.errors import ConfigError
 from jaxwbc.sim import operator as operator_lib
 
@@ -58,10 +60,6 @@ _OPERATOR_KEYS = {
 }  # fmt: skip
 _RANDOMISE_KEYS = {"stiffness_scale", "damping_scale", "speed_scale", "waypoint_jitter"}
 _OBSTACLE_KEYS = {"position"}
-
-
-def _static(default=None):
-    return dataclasses.field(default=default, metadata={"static": True})
 
 
 @jax.tree_util.register_dataclass
@@ -91,10 +89,10 @@ class Scenario:
     obstacles: jax.Array
     obstacle_mask: jax.Array
     goal_tolerance: jax.Array
-    name: str = _static("scenario")
-    dt: float = _static(0.002)
-    n_steps: int = _static(1000)
-    log_every: int = _static(10)
+    name: str = static_field("scenario")
+    dt: float = static_field(0.002)
+    n_steps: int = static_field(1000)
+    log_every: int = static_field(10)
 
     @property
     def duration(self) -> float:
@@ -247,7 +245,7 @@ def from_dict(data: dict, dtype=None) -> Scenario:
         mask[i] = True
 
     dtype = dtype or jnp.result_type(float)
-    f = lambda x: jnp.asarray(np.asarray(x, np.float64), dtype)  # noqa: E731
+    f = functools.partial(as_dtype, dtype=dtype)
     return Scenario(
         base_pose=f(base_pose),
         q_arm=f(q_arm),
