@@ -3,7 +3,7 @@
 One environment step = one control period (2 ms): operator force, F/T reading,
 controller step (admittance, CBF rows, tank row, QP), and the plant for 2 ms.
 
-- jaxwbc: `jaxwbc.sim.rollout.advance` under `jit(vmap(...))`, batch B of
+- jaxwbc: `jaxwbc.sim.loop.advance` under `jit(vmap(...))`, batch B of
   environments (per-environment operator randomisation and Params), the batch axis
   sharded over the XLA CPU devices (`--devices`, default 2: one per core), for the
   kinematic and the MJX plant, float64 throughout.
@@ -35,17 +35,18 @@ import numpy as np
 
 def numpy_inputs(params, robot) -> tuple[dict, tuple, dict]:
     """Params and Robot as NumPy dicts (picklable without jax) and the static flags."""
-    flags = (params.enable_safety, params.enable_inner_cylinder,
-             params.enable_outer_cylinder, params.enable_joint_limits,
-             params.safety_arm_only)  # fmt: skip
+    flags = tuple(params.get(name) for name in (
+        "enable_safety", "enable_inner_cylinder", "enable_outer_cylinder",
+        "enable_joint_limits", "safety_arm_only"))  # fmt: skip
     return _np_params(params), flags, _np_robot(robot)
 
 
 def _np_params(params) -> dict:
+    """{flat name: float64 array} of every array field of `params`."""
     return {
-        f.name: np.asarray(getattr(params, f.name), np.float64)
-        for f in __import__("dataclasses").fields(params)
-        if not f.metadata.get("static")
+        name: np.asarray(value, np.float64)
+        for name, value in params.flat().items()
+        if not isinstance(value, bool)
     }
 
 
@@ -382,8 +383,10 @@ def main() -> None:
 
     import jaxwbc
     from jaxwbc.control import kinematics
-    from jaxwbc.sim import rollout as rollout_lib
+    from jaxwbc.sim import loop
     from jaxwbc.sim import scenario as scenario_lib
+    from jaxwbc.sim.batch import batched
+    from jaxwbc.sim.plant import make_plant
 
     robot = jaxwbc.Robot.mir100_ur10e()
     params = jaxwbc.Params.default()
@@ -392,7 +395,7 @@ def main() -> None:
 
     # 1. like for like: the NumPy/OSQP controller vs jaxwbc.step on a recorded trajectory
     recorded = scenario.replace(duration=4.0, log_every=1)
-    _, log = jax.jit(rollout_lib.rollout)(recorded, params, rollout_lib.make_plant("mjx", robot))
+    _, log = jax.jit(loop.rollout)(recorded, params, make_plant("mjx", robot))
     log = jax.tree.map(np.asarray, log)
     inputs = numpy_inputs(params, robot)
     ctrl = NumpyController(*inputs, 4, kinematics.PINV_THRESHOLD)
@@ -421,23 +424,17 @@ def main() -> None:
     devices = jax.devices()
     rows = []
     for plant_name in args.plants:
-        plant = rollout_lib.make_plant(plant_name, robot)
+        plant = make_plant(plant_name, robot)
         for batch in args.batches:
             budget = 100_000 if args.quick else 300_000  # env-steps per measurement
             n_log = max(2, min(200, budget // (batch * scenario.log_every)))
             keys = jax.random.split(jax.random.key(0), batch)
             alphas = jnp.linspace(0.0, 20.0, batch)
-            batch_params = jax.vmap(lambda a: __import__("dataclasses").replace(params, alpha_a=a))(
-                alphas
-            )
+            batch_params = jax.vmap(lambda a: params.replace(alpha_a=a))(alphas)
             use = devices if batch % len(devices) == 0 else devices[:1]
-            start = rollout_lib.batched(
-                lambda p, k, pl=plant: rollout_lib.start(scenario, p, pl, k, robot), use
-            )
-            advance = rollout_lib.batched(
-                lambda p, c, pl=plant, n=n_log: rollout_lib.advance(scenario, p, pl, c, n, robot)[
-                    0
-                ],
+            start = batched(lambda p, k, pl=plant: loop.start(scenario, p, pl, k, robot), use)
+            advance = batched(
+                lambda p, c, pl=plant, n=n_log: loop.advance(scenario, p, pl, c, n, robot)[0],
                 use,
             )
             carry = jax.block_until_ready(start(batch_params, keys))

@@ -31,19 +31,38 @@ import numpy as np
 MAGIC = b"JAXWBC\x00\x01"
 
 
+def fail(message: str):
+    """One line on stderr and exit status 2, as for any bad input."""
+    print(f"run_exported: error: {message}", file=sys.stderr)
+    raise SystemExit(2)
+
+
 def read_artifact(path: str):
     """(header, exported) after the magic, length and checksum checks."""
-    with open(path, "rb") as f:
-        data = f.read()
-    if data[:8] != MAGIC:
-        raise SystemExit(f"{path}: not a jaxwbc artifact")
+    try:
+        with open(path, "rb") as f:
+            data = f.read()
+    except OSError as error:
+        fail(f"{path}: {error.strerror}")
+    if len(data) < 16 or data[:8] != MAGIC:
+        fail(f"{path}: not a jaxwbc artifact (bad magic or shorter than 16 bytes)")
     (length,) = struct.unpack("<Q", data[8:16])
-    header = json.loads(data[16 : 16 + length])
+    if len(data) < 16 + length:
+        fail(f"{path}: truncated artifact: header needs {length} bytes, {len(data) - 16} present")
+    try:
+        header = json.loads(data[16 : 16 + length])
+    except ValueError:
+        fail(f"{path}: damaged artifact: the header is not JSON")
     payload = data[16 + length :]
+    if len(payload) != header.get("payload_bytes"):
+        fail(
+            f"{path}: truncated artifact: payload has {len(payload)} bytes, "
+            f"header says {header.get('payload_bytes')}"
+        )
     body = {k: v for k, v in header.items() if k != "checksum"}
     canonical = json.dumps(body, sort_keys=True, separators=(",", ":")).encode()
-    if hashlib.sha256(canonical + payload).hexdigest() != header["checksum"]:
-        raise SystemExit(f"{path}: checksum mismatch, the artifact is damaged")
+    if hashlib.sha256(canonical + payload).hexdigest() != header.get("checksum"):
+        fail(f"{path}: damaged artifact: checksum mismatch")
     if header["dtype"] == "float64":
         jax.config.update("jax_enable_x64", True)
     # jaxlib binds its LAPACK kernels when it first lowers a linear-algebra op; a
@@ -65,8 +84,11 @@ def main(argv=None) -> int:
     step = jax.jit(exported.call)
     vectors = header["vectors"]
     dtype = np.dtype(header["dtype"])
-    with np.load(args.observations) as archive:
-        log = {field: archive[field] for field in archive.files}
+    try:
+        with np.load(args.observations) as archive:
+            log = {field: archive[field] for field in archive.files}
+    except (OSError, ValueError) as error:
+        fail(f"{args.observations}: cannot read the observation log ({error})")
     steps = log["time"].shape[0]
     dt = 1.0 / args.rate
 
@@ -82,8 +104,13 @@ def main(argv=None) -> int:
     out_slices = {name: where("output", name) for name in outputs_wanted}
     extra = ()
     if header["variant"] == "tunable":  # the exported gains, editable here
+        # "params.admittance.alpha_a" is header["params"]["admittance"]["alpha_a"]
+        def exported_value(name):
+            group, field = name.split(".")[1:]
+            return np.ravel(header["params"][group][field])
+
         params = np.concatenate(
-            [np.ravel(header["params"][f["name"][7:]]) for f in vectors["params"]["fields"]]
+            [exported_value(f["name"]) for f in vectors["params"]["fields"]]
         ).astype(dtype)
         extra = (params,)
     state = np.zeros(vectors["state"]["size"], dtype)  # stays on the device after step 0

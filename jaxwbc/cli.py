@@ -1,8 +1,16 @@
 """The `jaxwbc` command line.
 
-Arguments are parsed before jax is imported, so that `jaxwbc.runtime.configure` can set
-the XLA flags (CPU fusion emitters off, forced host device count) while they still take
-effect; that is why jax and the subcommands' modules are imported inside the handlers.
+Each subcommand's module registers its own parser through `add_command` (which gives
+every subcommand the global options and the help format that shows defaults) and
+imports its heavy modules inside its handler. `main` parses, sets the XLA flags with
+`jaxwbc.runtime.configure` (they take effect when jax starts its backend, at the first
+computation), then runs the handler.
+
+Errors: an expected user error (`jaxwbc.UserError`: a missing or malformed file, a bad
+value, a spec given to the wrong command, a damaged artifact) prints one line,
+`jaxwbc: error: ...`, on stderr and exits with status 2, as argparse does for bad
+arguments; `--debug` shows the traceback instead. Anything else is a bug and keeps its
+traceback.
 """
 
 from __future__ import annotations
@@ -12,8 +20,33 @@ import os
 import sys
 
 from jaxwbc import __version__, runtime
+from jaxwbc.errors import UserError
+from jaxwbc.export import command as export_command
 from jaxwbc.sim import command as sim_command
 from jaxwbc.sweep import command as sweep_command
+
+EXIT_USER_ERROR = 2
+EXIT_INTERRUPTED = 130
+
+
+def _global_options(defaults: bool) -> argparse.ArgumentParser:
+    """The options every subcommand accepts too (before or after its name).
+
+    The copy on the subcommands has no defaults (SUPPRESS), so that an option given
+    before the subcommand is not overwritten by the subcommand's default.
+    """
+    parser = argparse.ArgumentParser(add_help=False)
+    default = (lambda value: value) if defaults else (lambda value: argparse.SUPPRESS)
+    parser.add_argument(
+        "--devices", type=int, default=default(None), metavar="N",
+        help="number of XLA CPU devices to create; batches are split over them "
+        "(default: one per core available to this process for `sweep`, one otherwise)",
+    )  # fmt: skip
+    parser.add_argument(
+        "--debug", action="store_true", default=default(False),
+        help="show the traceback of an error instead of a one-line message",
+    )  # fmt: skip
+    return parser
 
 
 def _check(args: argparse.Namespace) -> int:
@@ -25,65 +58,50 @@ def _check(args: argparse.Namespace) -> int:
     return 0 if selfcheck.run(n=args.configurations, seed=args.seed) else 1
 
 
-def _export(args: argparse.Namespace) -> int:
-    from jaxwbc import export
-
-    return export.command(args)
-
-
-def _add_export(commands) -> None:
-    parser = commands.add_parser(
-        "export",
-        help="serialise the controller step with jax.export into one artifact",
-        description="Write the single-step controller as one file (JSON header + "
-        "jax.export payload) that runs with jax alone; see examples/run_exported.py.",
-    )
-    parser.add_argument("--params", metavar="FILE", help="JSON or TOML file of Params overrides")
-    parser.add_argument("--out", default="controller.jaxwbc", metavar="PATH")
-    parser.add_argument("--dtype", choices=("float32", "float64"), default="float64")
-    parser.add_argument(
-        "--platform", action="append", metavar="NAME",
-        help="target platform, repeatable (default: cpu)",
-    )  # fmt: skip
-    parser.add_argument(
-        "--tunable", action="store_true",
-        help="take Params as an input instead of baking the gains in",
-    )  # fmt: skip
-    parser.add_argument("--max-obstacles", type=int, default=4, metavar="K")
-    parser.set_defaults(handler=_export)
-
-
-def build_parser() -> argparse.ArgumentParser:
-    parser = argparse.ArgumentParser(
-        prog="jaxwbc",
-        description="Passive whole-body control of a mobile manipulator carrying a load "
-        "with a person (MiR100 + UR10e), in JAX.",
-    )
-    parser.add_argument("--version", action="version", version=f"jaxwbc {__version__}")
-    parser.add_argument(
-        "--devices",
-        type=int,
-        default=None,
-        metavar="N",
-        help="number of XLA CPU devices to create (default: one per core for `sweep`, "
-        "one otherwise); batches are split over them",
-    )
-    commands = parser.add_subparsers(dest="command", metavar="COMMAND")
-    check = commands.add_parser(
+def _add_check(add_command) -> None:
+    check = add_command(
         "check",
         help="check the installed kinematics against finite differences and MuJoCo",
         description="Compare the augmented Jacobian with finite differences of the tool "
         "pose, and forward kinematics and Jacobian columns with MuJoCo's C "
         "implementation on the shipped model; exit 1 if any error is above tolerance.",
     )
-    check.add_argument("--configurations", type=int, default=200, metavar="N")
-    check.add_argument("--seed", type=int, default=0)
+    check.add_argument("--configurations", type=int, default=200, metavar="N",
+                       help="random configurations to check")  # fmt: skip
+    check.add_argument("--seed", type=int, default=0, help="seed of the configurations")
     check.set_defaults(handler=_check)
-    _add_export(commands)
-    sweep_command.add_parser(commands)
-    sweep_command.add_tune_parser(commands)
-    sim_command.add_parser(commands)
+
+
+def build_parser() -> argparse.ArgumentParser:
+    parser = argparse.ArgumentParser(
+        prog="jaxwbc",
+        parents=[_global_options(defaults=True)],
+        description="Passive whole-body control of a mobile manipulator carrying a load "
+        "with a person (MiR100 + UR10e), in JAX.",
+    )
+    parser.add_argument("--version", action="version", version=f"jaxwbc {__version__}")
+    commands = parser.add_subparsers(dest="command", metavar="COMMAND")
+    parents = [_global_options(defaults=False)]
+
+    def add_command(name: str, *, help: str, description: str) -> argparse.ArgumentParser:
+        return commands.add_parser(
+            name, parents=parents, formatter_class=argparse.ArgumentDefaultsHelpFormatter,
+            help=help, description=description,
+        )  # fmt: skip
+
+    _add_check(add_command)
+    sim_command.add_parser(add_command)
+    sweep_command.add_parser(add_command)
+    sweep_command.add_tune_parser(add_command)
+    export_command.add_parser(add_command)
     return parser
+
+
+def available_cores() -> int:
+    """Cores this process may run on (what a scheduler or `taskset` granted)."""
+    if hasattr(os, "sched_getaffinity"):
+        return len(os.sched_getaffinity(0))
+    return os.cpu_count() or 1
 
 
 def main(argv: list[str] | None = None) -> int:
@@ -96,9 +114,24 @@ def main(argv: list[str] | None = None) -> int:
         parser.error(f"--devices={args.devices}: must be >= 1")
     devices = args.devices
     if devices is None and args.command == "sweep":
-        devices = os.cpu_count() or 1  # one XLA CPU device per core: the batch uses them all
+        devices = available_cores()  # one XLA CPU device per core: the batch uses them all
     runtime.configure(host_device_count=devices)
-    return args.handler(args)
+    try:
+        return args.handler(args)
+    except UserError as error:
+        if args.debug:
+            raise
+        print(f"jaxwbc: error: {_one_line(error)}", file=sys.stderr)
+        return EXIT_USER_ERROR
+    except KeyboardInterrupt:
+        if args.debug:
+            raise
+        print("jaxwbc: interrupted", file=sys.stderr)
+        return EXIT_INTERRUPTED
+
+
+def _one_line(error: Exception) -> str:
+    return " ".join(str(error).split())
 
 
 if __name__ == "__main__":

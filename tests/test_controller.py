@@ -3,8 +3,6 @@ fault handling, configuration errors, and jit / vmap behaviour."""
 
 from __future__ import annotations
 
-import dataclasses
-
 import hypothesis.strategies as st
 import jax
 import jax.numpy as jnp
@@ -15,6 +13,7 @@ from hypothesis import HealthCheck, given, settings
 import jaxwbc
 from jaxwbc import ConfigError
 from jaxwbc.control import admittance, controller, kinematics
+from jaxwbc.control.tank import TankParams
 
 ROBOT = jaxwbc.Robot.mir100_ur10e(jnp.float64)
 PARAMS = jaxwbc.Params.default(jnp.float64)
@@ -97,7 +96,7 @@ def test_adaptation_law_matches_hand_computed_values():
     mass_f = np.array([4.0, 4, 4, 10, 10, 10])
     damping_f = np.array([20.0, 20, 20, 50, 50, 50])
     force = mass_f * desired + damping_f * velocity
-    adapted = admittance.adapt(PARAMS, jnp.asarray(velocity), jnp.asarray(force))
+    adapted = admittance.adapt(PARAMS.admittance, jnp.asarray(velocity), jnp.asarray(force))
     expected_damping = [
         20 - 10 * 0.4,  # accelerating: 16
         20 + 20 * 2.0,  # decelerating: 60
@@ -173,20 +172,19 @@ def force_sequence(kind: str, magnitude: float, period: int, seed: int):
 def test_tank_never_drops_below_eps_and_energy_balances(
     kind, magnitude, period, seed, alpha_a, alpha_d, beta, eta, tank_margin, initial_speed
 ):
-    params = dataclasses.replace(
-        PARAMS,
+    params = PARAMS.replace(
         alpha_a=jnp.asarray(alpha_a),
         alpha_d=jnp.asarray(alpha_d),
         beta=jnp.asarray(beta),
         eta=jnp.asarray(eta),
-        tank_energy_init=PARAMS.tank_energy_min + tank_margin,
+        tank_energy_init=PARAMS.tank.energy_min + tank_margin,
     ).validate()
     forces = force_sequence(kind, magnitude, period, seed)
     velocity0 = jnp.zeros(6).at[0].set(initial_speed)
     log = closed_loop(params, forces, *no_obstacles(), velocity0)
     tank = np.asarray(log["tank"])
-    assert tank.min() >= float(params.tank_energy_min) - 1e-9
-    balance = float(params.tank_energy_init) + np.cumsum(
+    assert tank.min() >= float(params.tank.energy_min) - 1e-9
+    balance = float(params.tank.energy_init) + np.cumsum(
         DT * np.asarray(log["power"]) - np.asarray(log["clipped"])
     )
     np.testing.assert_allclose(tank, balance, rtol=0, atol=1e-9)
@@ -196,12 +194,12 @@ def test_tank_never_drops_below_eps_and_energy_balances(
 def test_tank_row_binds_when_the_operator_pulls_against_the_motion():
     """The load moves at 0.5 m/s and the operator pulls back at 40 N: the admittance
     would return energy faster than the near-empty tank holds; the row must bind."""
-    params = dataclasses.replace(PARAMS, tank_energy_init=jnp.asarray(0.6))
+    params = PARAMS.replace(tank_energy_init=jnp.asarray(0.6))
     forces = constant_force([-40.0, 0.0, 0.0, 0, 0, 0], PASSIVITY_STEPS)
     log = closed_loop(params, forces, *no_obstacles(), jnp.zeros(6).at[0].set(0.5))
     tank = np.asarray(log["tank"])
-    assert tank.min() >= float(params.tank_energy_min) - 1e-9
-    assert tank.min() <= float(params.tank_energy_min) + 1e-6  # the row was active
+    assert tank.min() >= float(params.tank.energy_min) - 1e-9
+    assert tank.min() <= float(params.tank.energy_min) + 1e-6  # the row was active
 
 
 # --- safety in closed loop -----------------------------------------------------------
@@ -215,22 +213,22 @@ def test_plank_pushed_towards_an_obstacle_keeps_the_safety_distance():
     mask = jnp.array([True, False])
     log = closed_loop(PARAMS, constant_force([15.0, 0.0, 0.0, 0, 0, 0], STEPS), obstacles, mask)
     distance = np.asarray(log["distance"])[:, 0]
-    assert distance.min() >= float(PARAMS.safety_distance) - 1e-3
-    assert distance.min() <= float(PARAMS.safety_distance) + 0.05  # it got there
+    assert distance.min() >= float(PARAMS.barriers.safety_distance) - 1e-3
+    assert distance.min() <= float(PARAMS.barriers.safety_distance) + 0.05  # it got there
     # ...and without the barrier the same push goes through the safety distance.
-    unsafe = dataclasses.replace(PARAMS, enable_safety=False)
+    unsafe = PARAMS.replace(enable_safety=False)
     free = np.asarray(
         closed_loop(unsafe, constant_force([15.0, 0, 0, 0, 0, 0], STEPS), obstacles, mask)[
             "distance"
         ]
     )
-    assert free[:, 0].min() < float(PARAMS.safety_distance) - 0.05
+    assert free[:, 0].min() < float(PARAMS.barriers.safety_distance) - 0.05
 
 
 def test_tool_stops_at_the_outer_cylinder_while_the_base_keeps_moving():
     # A 40 N push asks for 2 m/s, more than the base's 1.5 m/s: the arm reaches out.
     log = closed_loop(PARAMS, constant_force([40.0, 0.0, 0.0, 0, 0, 0], STEPS), *no_obstacles())
-    outer = float(PARAMS.outer_radius)
+    outer = float(PARAMS.barriers.outer_radius)
     radius = np.sqrt(outer**2 - np.asarray(log["h_outer"]))  # d1, tool from arm axis
     assert radius.max() <= outer + 1e-3
     reached = np.flatnonzero(radius > outer - 0.01)
@@ -246,11 +244,11 @@ def test_tool_stops_at_the_outer_cylinder_while_the_base_keeps_moving():
 def test_joint_limits_hold():
     q_home = np.asarray(ROBOT.q_home)
     # Tight limits around home on the shoulder and elbow; the push drives both.
-    q_max = np.asarray(PARAMS.joint_position_max).copy()
-    q_min = np.asarray(PARAMS.joint_position_min).copy()
+    q_max = np.asarray(PARAMS.barriers.joint_position_max).copy()
+    q_min = np.asarray(PARAMS.barriers.joint_position_min).copy()
     q_max[1], q_min[2] = q_home[1] + 0.05, q_home[2] - 0.05
-    params = dataclasses.replace(
-        PARAMS, joint_position_max=jnp.asarray(q_max), joint_position_min=jnp.asarray(q_min)
+    params = PARAMS.replace(
+        joint_position_max=jnp.asarray(q_max), joint_position_min=jnp.asarray(q_min)
     ).validate()
     log = closed_loop(params, constant_force([30.0, 0.0, 10.0, 0, 0, 0], STEPS), *no_obstacles())
     q = np.asarray(log["q"])
@@ -259,8 +257,7 @@ def test_joint_limits_hold():
 
 
 def test_with_every_barrier_off_and_a_full_tank_the_qp_does_nothing():
-    params = dataclasses.replace(
-        PARAMS,
+    params = PARAMS.replace(
         enable_safety=False,
         enable_inner_cylinder=False,
         enable_outer_cylinder=False,
@@ -279,7 +276,7 @@ def test_with_every_barrier_off_and_a_full_tank_the_qp_does_nothing():
         qdot = np.concatenate([command.wheel_speeds, command.joint_speeds])
         J = np.asarray(kinematics.jacobian(ROBOT, base, q_arm))
         # min ||qdot||_W s.t. J qdot = xd_a (W = I would be the paper's plain J^+).
-        scale = 1 / np.sqrt(np.asarray(params.qdot_weight))
+        scale = 1 / np.sqrt(np.asarray(params.motion.qdot_weight))
         expected = scale * (np.linalg.pinv(J * scale) @ np.asarray(info.admittance_velocity))
         np.testing.assert_allclose(qdot, expected, atol=1e-10)
         assert int(info.fault) == 0
@@ -336,7 +333,7 @@ def test_bad_configuration_names_the_field(overrides, field):
 
 def test_validation_checks_every_setting_of_a_batch():
     batch = jax.tree.map(lambda x: jnp.stack([x, x]), PARAMS)
-    batch = dataclasses.replace(batch, beta=jnp.array([0.5, 1.5]))
+    batch = batch.replace(beta=jnp.array([0.5, 1.5]))
     with pytest.raises(ConfigError, match=r"Params\.beta=1\.5"):
         batch.validate()
 
@@ -351,7 +348,7 @@ def test_jit_vmap_plain_agree_over_a_batch_of_params_without_recompiling():
     )  # fmt: skip
     alphas = [0.0, 2.0, 4.0]
     batch = jax.tree.map(lambda *x: jnp.stack(x), *[
-        dataclasses.replace(PARAMS, alpha_a=jnp.asarray(a), beta=jnp.asarray(0.2 + a / 10))
+        PARAMS.replace(alpha_a=jnp.asarray(a), beta=jnp.asarray(0.2 + a / 10))
         for a in alphas
     ])  # fmt: skip
 
@@ -380,3 +377,70 @@ def test_jit_vmap_plain_agree_over_a_batch_of_params_without_recompiling():
     # The gains do act: a larger alpha_a lowers the damping of the pushed axis more.
     damping = np.asarray(batched[1])[:, 0]
     assert damping[0] > damping[1] > damping[2]
+
+
+# --- parameter groups ------------------------------------------------------------------
+
+
+def test_flat_dotted_and_nested_names_reach_the_same_field():
+    by_flat = jaxwbc.Params.default(alpha_a=3.0, tank_energy_min=0.25)
+    by_dotted = jaxwbc.Params.default(**{"admittance.alpha_a": 3.0, "tank.energy_min": 0.25})
+    for params in (by_flat, by_dotted):
+        assert float(params.admittance.alpha_a) == 3.0
+        assert float(params.tank.energy_min) == 0.25
+        assert float(params.get("tank_energy_min")) == 0.25
+    assert jax.tree.all(jax.tree.map(lambda a, b: bool(jnp.all(a == b)), by_flat, by_dotted))
+    changed = PARAMS.replace(inner_radius=0.5, **{"barriers.enable_safety": False})
+    assert float(changed.barriers.inner_radius) == 0.5 and changed.barriers.enable_safety is False
+    assert float(PARAMS.barriers.inner_radius) == 0.35  # replace copies
+
+
+def test_each_group_declares_its_fields_once_and_validates_on_its_own():
+    names = jaxwbc.Params.names()
+    declared = [
+        f"{group.prefix}{field}"
+        for group in jaxwbc.Params.GROUPS.values()
+        for field in (*group.declarations(), *group.flags())
+    ]
+    assert len(declared) == len(set(declared)) == len(names)  # flat names are unique
+    for group in jaxwbc.Params.GROUPS.values():
+        default = group.default(jnp.float64)
+        for field, declaration in group.declarations().items():
+            assert np.shape(getattr(default, field)) == declaration.shape, field
+    with pytest.raises(ConfigError, match=r"TankParams\.energy_init=0\.1: must be > energy_min"):
+        TankParams.default(energy_init=0.1)
+
+
+def test_a_params_file_round_trips_exactly(tmp_path):
+    from jaxwbc import params_file
+
+    tuned = jaxwbc.Params.default(jnp.float64, alpha_a=11.4812345678901, beta=0.2240000001)
+    path = params_file.write(tmp_path / "p.json", tuned)
+    again = params_file.read(path, jnp.float64)
+    assert jax.tree.all(jax.tree.map(lambda a, b: bool(jnp.all(a == b)), tuned, again))
+    flat = tmp_path / "flat.json"
+    flat.write_text('{"alpha_a": 2.0, "admittance.beta": 0.3, "tank": {"energy_max": 12.0}}')
+    read = params_file.read(flat, jnp.float64)
+    assert (float(read.admittance.alpha_a), float(read.admittance.beta)) == (2.0, 0.3)
+    assert float(read.tank.energy_max) == 12.0
+
+
+@pytest.mark.parametrize(
+    ("arguments", "field"),
+    [
+        (([1.0, 2.0, 3.0], [0, 0, 0], "home"), "Observation.wrench"),
+        ((np.zeros(6), [0, 0], "home"), "Observation.base_pose"),
+        ((np.zeros(6), [0, 0, 0], "short"), "Observation.q_arm"),
+        ((np.zeros(6), [0, 0, 0], "home", [[1.0, 2.0]]), "Observation.obstacles"),
+        ((np.zeros(6), [0, 0, 0], "home", [[1.0, 2.0, 3.0]], [[0.0, 0.0]]),
+         "Observation.obstacle_velocities"),
+        ((np.zeros(6), [0, 0, 0], "home", None, None, None, [0.0, 1.0]), "Observation.time"),
+        ((np.zeros(6), "abc", "home"), "Observation.base_pose"),
+    ],
+)  # fmt: skip
+def test_observation_create_checks_every_shape(arguments, field):
+    q_home = np.asarray(ROBOT.q_home)
+    q = {"home": q_home, "short": q_home[:4]}
+    arguments = tuple(q.get(a, a) if isinstance(a, str) and a in q else a for a in arguments)
+    with pytest.raises(ConfigError, match=field):
+        jaxwbc.Observation.create(*arguments)

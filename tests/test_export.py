@@ -3,7 +3,6 @@ and the refusal of damaged or mismatched artifacts."""
 
 from __future__ import annotations
 
-import dataclasses
 import json
 import struct
 import subprocess
@@ -16,8 +15,9 @@ import numpy as np
 import pytest
 
 import jaxwbc
-from jaxwbc import export
+from jaxwbc import export, params_file
 from jaxwbc.control import kinematics
+from jaxwbc.export import artifact, packing
 
 ROBOT = jaxwbc.Robot.mir100_ur10e(jnp.float64)
 PARAMS = jaxwbc.Params.default(jnp.float64)
@@ -60,7 +60,7 @@ def record_trajectory(params, robot, dtype, baked=True):
         q = q + DT * command.joint_speeds
         observations.append(obs)
         commands.append(command)
-        states.append(export.flatten("state", state))
+        states.append(packing.flatten("state", state))
     stack = lambda items: jax.tree.map(lambda *x: np.stack(x), *items)  # noqa: E731
     return stack([o._asdict() for o in observations]), stack(commands), stack(states)
 
@@ -134,7 +134,7 @@ def test_tunable_artifact_matches_the_live_step_and_retunes(recorded, recorded_t
     np.testing.assert_allclose(joints, commands.joint_speeds, rtol=0, atol=1e-12)
     np.testing.assert_allclose(wheels, commands.wheel_speeds, rtol=0, atol=1e-12)
     # Retuned through the inputs: equals the live step with those gains, no re-export.
-    retuned = dataclasses.replace(PARAMS, alpha_a=jnp.asarray(2.0), beta=jnp.asarray(0.8))
+    retuned = PARAMS.replace(alpha_a=jnp.asarray(2.0), beta=jnp.asarray(0.8))
     live = record_trajectory(retuned, ROBOT, jnp.float64, baked=False)
     _, joints_retuned, _ = replay(loaded, live[0], loaded.params_vector(retuned))
     np.testing.assert_allclose(joints_retuned, live[1].joint_speeds, rtol=0, atol=1e-12)
@@ -187,7 +187,7 @@ def test_live_controller_class_matches_the_jitted_step(recorded):
 def _rewrite_header(data: bytes, **changes) -> bytes:
     header, payload = export.read_header(data)
     header |= changes
-    header["checksum"] = export._checksum(header, payload)
+    header["checksum"] = artifact._checksum(header, payload)
     body = json.dumps(header, sort_keys=True, separators=(",", ":")).encode()
     return export.MAGIC + struct.pack("<Q", len(body)) + body + payload
 
@@ -215,12 +215,12 @@ def test_damaged_or_mismatched_artifacts_are_refused(artifacts, tmp_path, damage
 
 
 def test_params_file_round_trips_and_rejects_unknown_fields(tmp_path):
-    tuned = dataclasses.replace(PARAMS, alpha_a=jnp.asarray(3.5), eta=jnp.asarray(0.7))
+    tuned = PARAMS.replace(alpha_a=jnp.asarray(3.5), eta=jnp.asarray(0.7))
     path = tmp_path / "tuned.json"
-    path.write_text(json.dumps(export.params_to_json(tuned)))
-    loaded = export.load_params(path, jnp.float64)
+    path.write_text(json.dumps(params_file.to_json(tuned)))
+    loaded = params_file.read(path, jnp.float64)
     for a, b in zip(jax.tree.leaves(loaded), jax.tree.leaves(tuned), strict=True):
         np.testing.assert_array_equal(a, b)
     path.write_text(json.dumps({"alpha_b": 1.0}))
     with pytest.raises(jaxwbc.ConfigError, match=r"Params\.alpha_b"):
-        export.load_params(path)
+        params_file.read(path)

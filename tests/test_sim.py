@@ -6,7 +6,6 @@ and the corridor run (the one long rollout) done once in a module fixture.
 
 from __future__ import annotations
 
-import dataclasses
 from pathlib import Path
 
 import jax
@@ -16,22 +15,25 @@ import pytest
 
 import jaxwbc
 from jaxwbc.control.controller import Command
+from jaxwbc.sim import loop
+from jaxwbc.sim import metrics as metrics_lib
 from jaxwbc.sim import operator as operator_lib
-from jaxwbc.sim import rollout as rollout_lib
 from jaxwbc.sim import scenario as scenario_lib
-from jaxwbc.sim.plant import KinematicPlant, MjxPlant, transported_wrench
+from jaxwbc.sim.kinematic_plant import KinematicPlant
+from jaxwbc.sim.mjx_plant import MjxPlant
+from jaxwbc.sim.plant import transported_wrench
 
 ROOT = Path(__file__).resolve().parents[1]
 ROBOT = jaxwbc.Robot.mir100_ur10e()
 KINEMATIC = KinematicPlant(ROBOT)
 
-_rollout = jax.jit(rollout_lib.rollout)
-_rollout_batch = jax.jit(jax.vmap(rollout_lib.rollout, in_axes=(None, 0, None)))
+_rollout = jax.jit(loop.rollout)
+_rollout_batch = jax.jit(jax.vmap(loop.rollout, in_axes=(None, 0, None)))
 
 
 def fixed_admittance(params):
     """The paper's comparison: M = M_f, D = D_f (no adaptation)."""
-    return dataclasses.replace(params, alpha_a=jnp.asarray(0.0), alpha_d=jnp.asarray(0.0))
+    return params.replace(alpha_a=jnp.asarray(0.0), alpha_d=jnp.asarray(0.0))
 
 
 def stack(*trees):
@@ -150,9 +152,9 @@ def corridor():
 
 def test_corridor_defaults_are_safe_and_passive(corridor):
     scenario, params, metrics, log = corridor
-    assert float(metrics.tank_min[0]) >= float(params.tank_energy_min)
-    assert float(log.tank_energy[0].min()) >= float(params.tank_energy_min)
-    assert float(metrics.distance_min[0]) >= float(params.safety_distance) - 1e-3
+    assert float(metrics.tank_min[0]) >= float(params.tank.energy_min)
+    assert float(log.tank_energy[0].min()) >= float(params.tank.energy_min)
+    assert float(metrics.distance_min[0]) >= float(params.barriers.safety_distance) - 1e-3
     assert int(metrics.qp_faults[0]) == 0 and int(metrics.qp_faults[1]) == 0
     assert np.all(np.isfinite(np.asarray(log.hand_force)))
     # the carry is done: the far end reached the last waypoint and the operator let go
@@ -160,9 +162,11 @@ def test_corridor_defaults_are_safe_and_passive(corridor):
     assert float(metrics.tracking_error_max[0]) < 0.3
     # the commands stay below the limits the QP enforces
     assert np.all(
-        np.asarray(metrics.joint_speed_peak[0]) <= np.asarray(params.joint_speed_max) + 1e-9
+        np.asarray(metrics.joint_speed_peak[0]) <= np.asarray(params.motion.joint_speed_max) + 1e-9
     )
-    assert np.all(np.asarray(metrics.wheel_speed_peak[0]) <= float(params.wheel_speed_max) + 1e-9)
+    assert np.all(
+        np.asarray(metrics.wheel_speed_peak[0]) <= float(params.motion.wheel_speed_max) + 1e-9
+    )
 
 
 @pytest.mark.xfail(
@@ -184,7 +188,7 @@ def test_metrics_agree_with_the_log(corridor):
     force = np.linalg.norm(np.asarray(log.hand_force[0]), axis=-1)
     assert float(metrics.effort_max[0]) >= force.max() - 1e-9
     np.testing.assert_allclose(float(metrics.effort_mean[0]), force.mean(), rtol=0.05)
-    tolerance = 2 * rollout_lib.FORCE_BIN_WIDTH + 0.02 * force.max()
+    tolerance = 2 * metrics_lib.FORCE_BIN_WIDTH + 0.02 * force.max()
     np.testing.assert_allclose(
         float(metrics.effort_p95[0]), np.percentile(force, 95), atol=tolerance
     )
@@ -203,8 +207,7 @@ def test_vmap_over_8_params_equals_8_separate_rollouts():
     scenario = scenario_lib.builtin("straight").replace(duration=0.6)
     base = jaxwbc.Params.default()
     settings = [
-        dataclasses.replace(
-            base,
+        base.replace(
             alpha_a=jnp.asarray(2.0 * i),
             alpha_d=jnp.asarray(5.0 + 3.0 * i),
             beta=jnp.asarray(0.2 + 0.08 * i),
@@ -212,9 +215,9 @@ def test_vmap_over_8_params_equals_8_separate_rollouts():
         for i in range(8)
     ]
     key = jax.random.key(3)
-    batched = jax.jit(jax.vmap(rollout_lib.rollout, in_axes=(None, 0, None, None)))
+    batched = jax.jit(jax.vmap(loop.rollout, in_axes=(None, 0, None, None)))
     metrics, log = batched(scenario, stack(*settings), KINEMATIC, key)
-    single = jax.jit(rollout_lib.rollout)
+    single = jax.jit(loop.rollout)
     efforts = []
     for i, params in enumerate(settings):
         m, lg = single(scenario, params, KINEMATIC, key)
@@ -229,8 +232,8 @@ def test_rollout_is_differentiable_with_checkpointing():
     scenario = scenario_lib.builtin("straight").replace(duration=1.2)
 
     def effort(alpha_a):
-        params = dataclasses.replace(jaxwbc.Params.default(), alpha_a=alpha_a)
-        return rollout_lib.rollout(scenario, params, KINEMATIC, checkpoint=True)[0].effort_mean
+        params = jaxwbc.Params.default().replace(alpha_a=alpha_a)
+        return loop.rollout(scenario, params, KINEMATIC, checkpoint=True)[0].effort_mean
 
     gradient = jax.jit(jax.grad(effort))(jnp.asarray(10.0))
     value = jax.jit(effort)
@@ -346,8 +349,8 @@ def test_corridor_on_mjx_is_safe_passive_and_needs_less_effort(corridor_mjx, cor
     """
     scenario, params, metrics, log = corridor_mjx
     for i in range(2):
-        assert float(metrics.tank_min[i]) >= float(params.tank_energy_min)
-        assert float(metrics.distance_min[i]) >= float(params.safety_distance) - 1e-3
+        assert float(metrics.tank_min[i]) >= float(params.tank.energy_min)
+        assert float(metrics.distance_min[i]) >= float(params.barriers.safety_distance) - 1e-3
         assert int(metrics.qp_faults[i]) == 0
         assert float(metrics.completion_time[i]) < scenario.duration
     assert float(metrics.effort_mean[0]) < float(metrics.effort_mean[1])
@@ -358,11 +361,19 @@ def test_corridor_on_mjx_is_safe_passive_and_needs_less_effort(corridor_mjx, cor
 # --- command line ------------------------------------------------------------------------
 
 
-def test_cli_module_does_not_start_jax():
+def test_importing_the_cli_starts_no_backend_so_the_xla_flags_still_apply():
     import subprocess
     import sys
 
-    code = "import sys, jaxwbc.cli; jaxwbc.cli.build_parser(); assert 'jax' not in sys.modules"
+    code = (
+        "import jaxwbc.cli, jaxwbc.sim, jaxwbc.export, jaxwbc.sweep.tune\n"
+        "from jaxwbc import runtime\n"
+        "jaxwbc.cli.build_parser()\n"
+        "assert not runtime._jax_backend_started()\n"
+        "runtime.configure(host_device_count=3)\n"
+        "import jax\n"
+        "assert jax.device_count() == 3, jax.devices()\n"
+    )
     subprocess.run([sys.executable, "-c", code], check=True)
 
 

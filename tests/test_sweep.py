@@ -122,7 +122,7 @@ def test_an_interrupted_sweep_resumes_to_the_same_table(uninterrupted, tmp_path,
 
     def dying_write(path, indices, columns):
         if len(written) == 1:  # die while writing the second chunk: a partial file stays
-            path.with_name(path.name + ".partial.npz").write_bytes(b"half a chunk")
+            path.with_name(path.name + ".partial").write_bytes(b"half a chunk")
             raise KeyboardInterrupt
         written.append(path)
         original(path, indices, columns)

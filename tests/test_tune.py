@@ -3,8 +3,6 @@ settings by construction, and resuming an interrupted tuning to the same result.
 
 from __future__ import annotations
 
-import dataclasses
-
 import jax
 import jax.numpy as jnp
 import numpy as np
@@ -36,19 +34,20 @@ def test_loss_gradient_matches_central_differences_for_every_gain():
     keys = tune_lib._keys(SPEC, 0, 0, SPEC.randomisations)
 
     def loss_of_gains(gains):  # effort + tracking, directly in the gains
-        params = dataclasses.replace(base, **{n: gains[i] for i, n in enumerate(GAINS)})
+        params = base.replace(**{n: gains[i] for i, n in enumerate(GAINS)})
         losses, _ = jax.vmap(lambda key: _one(params, key))(keys)
         return jnp.mean(losses)
 
-    from jaxwbc.sim import rollout as rollout_lib
+    from jaxwbc.sim import loop
     from jaxwbc.sim import scenario as scenario_lib
+    from jaxwbc.sim.plant import make_plant
 
     # A short push and stop, so that both intentions (and so all four gains) occur.
     scenario = scenario_lib.loads(SHORT_CARRY)
-    plant = rollout_lib.make_plant("kinematic")
+    plant = make_plant("kinematic")
 
     def _one(params, key):
-        metrics = rollout_lib.rollout(scenario, params, plant, key, checkpoint=True)[0]
+        metrics = loop.rollout(scenario, params, plant, key, checkpoint=True)[0]
         return metrics.effort_mean + 10.0 * metrics.tracking_error_rms, None
 
     # A setting where the intention switch does not flip inside the difference step.
@@ -71,13 +70,11 @@ def test_reparameterisation_round_trips_and_keeps_every_setting_valid():
     z = tune_lib.to_unconstrained(spec, base)
     back = tune_lib.from_unconstrained(spec, jnp.asarray(z), base)
     for name in spec.tune:
-        np.testing.assert_allclose(
-            float(getattr(back, name)), float(getattr(base, name)), rtol=1e-12
-        )
+        np.testing.assert_allclose(float(back.get(name)), float(base.get(name)), rtol=1e-12)
     for z in np.random.default_rng(0).normal(scale=8.0, size=(50, 4)):
         params = tune_lib.from_unconstrained(spec, jnp.asarray(z), base)
         params.validate()  # beta in (0, 1), eta > 0, R1 < R2 whatever z is
-        assert float(params.outer_radius) > float(params.inner_radius)
+        assert float(params.get("outer_radius")) > float(params.get("inner_radius"))
 
 
 @pytest.mark.parametrize(

@@ -46,24 +46,82 @@ from typing import NamedTuple
 import jax
 import jax.numpy as jnp
 
+from jaxwbc.control.fields import ParamGroup, group, param
+from jaxwbc.control.robot import N_TWIST
+
 ACCELERATING = 1
 DECELERATING = -1
+
+_LINEAR_ANGULAR = "kg (x, y, z), kg m^2 (roll, pitch, yaw)"
+_DAMPING_UNIT = "N s/m (x, y, z), N m s/rad (roll, pitch, yaw)"
+
+
+@group
+class AdmittanceParams(ParamGroup):
+    """The admittance and its adaptation gains (task axes x, y, z, roll, pitch, yaw).
+
+    Defaults: the paper gives M_f = 4 kg and D_f = 20 N s/m. The rest is ours:
+    - angular M_f = 10 kg m^2, D_f = 50 N m s/rad (the linear axes' 0.2 s ratio): a
+      10 N sideways pull at the far end of the 2.5 m plank (25 N m) turns it at
+      0.5 rad/s, a walking-pace turn;
+    - alpha_a = 10, alpha_d = 20 N s^3/m^2, beta = 0.5, eta = 0.2 (Lecours et al. 2012
+      report gains of this order): a desired acceleration of 1 m/s^2 halves the damping
+      when speeding up and doubles it when stopping;
+    - mass and damping may vary between 1/4 and 4 times their defaults.
+    """
+
+    mass_default: jax.Array = param(
+        [4.0, 4.0, 4.0, 10.0, 10.0, 10.0], shape=(N_TWIST,), unit=_LINEAR_ANGULAR, gt=0,
+        doc="M_f, the nominal (fixed-admittance) mass",
+    )  # fmt: skip
+    damping_default: jax.Array = param(
+        [20.0, 20.0, 20.0, 50.0, 50.0, 50.0], shape=(N_TWIST,), unit=_DAMPING_UNIT, gt=0,
+        doc="D_f, the nominal damping",
+    )  # fmt: skip
+    alpha_a: jax.Array = param(
+        10.0, unit="N s^3/m^2", ge=0, doc="damping decrease per |xdd| when accelerating"
+    )
+    alpha_d: jax.Array = param(
+        20.0, unit="N s^3/m^2", ge=0, doc="damping increase per |xdd| when decelerating"
+    )
+    beta: jax.Array = param(
+        0.5, gt=0, lt=1, doc="the decelerating M/D ratio tends to (1 - beta) M_f/D_f"
+    )
+    eta: jax.Array = param(0.2, gt=0, doc="smoothness of that change, per unit of damping change")
+    mass_min: jax.Array = param(
+        [1.0, 1.0, 1.0, 2.5, 2.5, 2.5], shape=(N_TWIST,), unit=_LINEAR_ANGULAR, gt=0,
+        le="mass_default", doc="lower clamp of the adapted mass",
+    )  # fmt: skip
+    mass_max: jax.Array = param(
+        [16.0, 16.0, 16.0, 40.0, 40.0, 40.0], shape=(N_TWIST,), unit=_LINEAR_ANGULAR,
+        ge="mass_default", doc="upper clamp of the adapted mass",
+    )  # fmt: skip
+    damping_min: jax.Array = param(
+        [5.0, 5.0, 5.0, 12.5, 12.5, 12.5], shape=(N_TWIST,), unit=_DAMPING_UNIT, gt=0,
+        le="damping_default", doc="lower clamp of the adapted damping",
+    )  # fmt: skip
+    damping_max: jax.Array = param(
+        [80.0, 80.0, 80.0, 200.0, 200.0, 200.0], shape=(N_TWIST,), unit=_DAMPING_UNIT,
+        ge="damping_default", doc="upper clamp of the adapted damping",
+    )  # fmt: skip
 
 
 class Adaptation(NamedTuple):
     """Adapted admittance parameters for one step."""
 
-    mass: jax.Array  # (6,) kg or kg m^2
-    damping: jax.Array  # (6,) N s/m or N m s/rad
-    intention: jax.Array  # (6,) int32: ACCELERATING or DECELERATING
+    mass: jax.Array  # (N_TWIST,) kg or kg m^2
+    damping: jax.Array  # (N_TWIST,) N s/m or N m s/rad
+    intention: jax.Array  # (N_TWIST,) int32: ACCELERATING or DECELERATING
 
 
-def desired_acceleration(params, velocity: jax.Array, force: jax.Array) -> jax.Array:
-    """(6,) the acceleration the operator asks for: (F - D_f xd) / M_f."""
+def desired_acceleration(
+    params: AdmittanceParams, velocity: jax.Array, force: jax.Array
+) -> jax.Array:
+    """(N_TWIST,) the acceleration the operator asks for: (F - D_f xd) / M_f."""
     return (force - params.damping_default * velocity) / params.mass_default
 
 
-def adapt(params, velocity: jax.Array, force: jax.Array) -> Adaptation:
+def adapt(params: AdmittanceParams, velocity: jax.Array, force: jax.Array) -> Adaptation:
     """Mass and damping from the intention of each axis (module docstring)."""
     mass_f, damping_f = params.mass_default, params.damping_default
     acceleration = desired_acceleration(params, velocity, force)

@@ -22,14 +22,60 @@ from typing import NamedTuple
 
 import jax
 import jax.numpy as jnp
+import numpy as np
 
-from jaxwbc.control import kinematics
+from jaxwbc.control import kinematics, linalg
+from jaxwbc.control.fields import ParamGroup, flag, group, param
+from jaxwbc.control.robot import N_JOINTS, N_WHEELS
+
+
+@group
+class BarrierParams(ParamGroup):
+    """CBF gains gamma (1/s) of the class-K functions gamma h, slack weights l_m (larger
+    is stiffer: the priorities), the safety distance, the workspace radii, the joint
+    ranges, and which barriers are in force.
+
+    Defaults: gains 2/s (safety) and 5/s (cylinders, joints); slack weights 1e4 (safety,
+    joints) and 1e3 (cylinders): safety first; D_min = 0.3 m (the paper); R1 = 0.35 m,
+    R2 = 1.1 m (UR10e reach 1.3 m); UR10e joint ranges (+-2 pi, elbow +-pi).
+    """
+
+    gain_safety: jax.Array = param(2.0, unit="1/s", gt=0, doc="plank-obstacle CBF gain")
+    gain_inner_cylinder: jax.Array = param(5.0, unit="1/s", gt=0, doc="R1 cylinder CBF gain")
+    gain_outer_cylinder: jax.Array = param(5.0, unit="1/s", gt=0, doc="R2 cylinder CBF gain")
+    gain_joint_limits: jax.Array = param(5.0, unit="1/s", gt=0, doc="joint-limit CBF gain")
+    weight_safety: jax.Array = param(1e4, gt=0, doc="slack weight of the safety rows")
+    weight_inner_cylinder: jax.Array = param(1e3, gt=0, doc="slack weight of the R1 row")
+    weight_outer_cylinder: jax.Array = param(1e3, gt=0, doc="slack weight of the R2 row")
+    weight_joint_limits: jax.Array = param(1e4, gt=0, doc="slack weight of the joint rows")
+    safety_distance: jax.Array = param(
+        0.3, unit="m", gt=0, doc="D_min, least plank-obstacle distance"
+    )
+    inner_radius: jax.Array = param(0.35, unit="m", gt=0, doc="R1: the tool stays outside it")
+    outer_radius: jax.Array = param(
+        1.1, unit="m", gt="inner_radius", doc="R2 > R1: the tool stays inside it"
+    )
+    joint_position_min: jax.Array = param(
+        [-2 * np.pi, -2 * np.pi, -np.pi, -2 * np.pi, -2 * np.pi, -2 * np.pi],
+        shape=(N_JOINTS,), unit="rad", doc="lower joint limits",
+    )  # fmt: skip
+    joint_position_max: jax.Array = param(
+        [2 * np.pi, 2 * np.pi, np.pi, 2 * np.pi, 2 * np.pi, 2 * np.pi],
+        shape=(N_JOINTS,), unit="rad", gt="joint_position_min", doc="upper joint limits",
+    )  # fmt: skip
+    enable_safety: bool = flag(True, "the plank-obstacle rows are in force")
+    enable_inner_cylinder: bool = flag(True, "the R1 row is in force")
+    enable_outer_cylinder: bool = flag(True, "the R2 row is in force")
+    enable_joint_limits: bool = flag(True, "the joint-limit rows are in force")
+    safety_arm_only: bool = flag(
+        False, "the paper's arm-only safety row instead of the full-Jacobian one"
+    )
 
 
 class Rows(NamedTuple):
     """A block of k slack-relaxed constraint rows on qdot."""
 
-    normal: jax.Array  # (k, 8) dh/dq for each row
+    normal: jax.Array  # (k, N_QDOT) dh/dq for each row
     lower: jax.Array  # (k,) lower bound on normal . qdot + delta, -inf if none
     upper: jax.Array  # (k,) upper bound, +inf if none
     value: jax.Array  # (k,) barrier value h (m^2 for distances, rad for joints)
@@ -60,7 +106,7 @@ def closest_on_segment(start: jax.Array, end: jax.Array, point: jax.Array):
 
 
 def plank_safety(
-    params,
+    params: BarrierParams,
     robot,
     kin: kinematics.WholeBody,
     obstacles: jax.Array,
@@ -107,7 +153,7 @@ def plank_safety(
     fell to 0.003 m, against 0.3 m asked. Hence the default.
     """
     start = kin.p_world_tool
-    end = start + kinematics.mm(kin.R_world_tool, robot.plank_length * robot.plank_axis_tool)
+    end = start + linalg.mm(kin.R_world_tool, robot.plank_length * robot.plank_axis_tool)
 
     def one(point, velocity):
         _, closest = closest_on_segment(start, end, point)
@@ -119,11 +165,11 @@ def plank_safety(
         J_c = kinematics.offset_point_jacobian(kin.jacobian, closest - start)
         gain = 2 * jnp.abs(d)
         if params.safety_arm_only:  # static: the paper's J_lim, base motion as drift
-            base_velocity = kinematics.mm(J_c[:, :2], wheel_speeds_prev)
-            normal = gain * kinematics.mm(n, kinematics.arm_only(J_c))
+            base_velocity = linalg.mm(J_c[:, :N_WHEELS], wheel_speeds_prev)
+            normal = gain * linalg.mm(n, kinematics.arm_only(J_c))
             lower = -params.gain_safety * h + gain * jnp.dot(n, velocity - base_velocity)
         else:
-            normal = gain * kinematics.mm(n, J_c)
+            normal = gain * linalg.mm(n, J_c)
             lower = -params.gain_safety * h + gain * jnp.dot(n, velocity)
         return normal, lower, h, d
 
@@ -140,7 +186,7 @@ def plank_safety(
     return rows, distance
 
 
-def workspace_cylinders(params, kin: kinematics.WholeBody) -> Rows:
+def workspace_cylinders(params: BarrierParams, kin: kinematics.WholeBody) -> Rows:
     """Inner (R1) and outer (R2) vertical cylinders about the arm base axis.
 
     d1^2 = x^2 + y^2 of the tool point in the arm base frame, whose velocity is the arm
@@ -155,7 +201,7 @@ def workspace_cylinders(params, kin: kinematics.WholeBody) -> Rows:
     x, y = kin.p_arm_tool[0], kin.p_arm_tool[1]
     radius_sq = x * x + y * y
     arm_row = 2 * (x * kin.jacobian_arm[0] + y * kin.jacobian_arm[1])
-    a = jnp.concatenate([jnp.zeros((2,), arm_row.dtype), arm_row])
+    a = jnp.concatenate([jnp.zeros((N_WHEELS,), arm_row.dtype), arm_row])
     h = jnp.stack([radius_sq - params.inner_radius**2, params.outer_radius**2 - radius_sq])
     gains = jnp.stack([params.gain_inner_cylinder, params.gain_outer_cylinder])
     return Rows(
@@ -170,7 +216,7 @@ def workspace_cylinders(params, kin: kinematics.WholeBody) -> Rows:
     )
 
 
-def joint_limits(params, q_arm: jax.Array) -> Rows:
+def joint_limits(params: BarrierParams, q_arm: jax.Array) -> Rows:
     """One two-sided row per arm joint for its position limits.
 
     h_lo = q - q_min and h_hi = q_max - q give qd >= -gamma h_lo and qd <= gamma h_hi.
@@ -183,13 +229,14 @@ def joint_limits(params, q_arm: jax.Array) -> Rows:
     h_lo = q_arm - params.joint_position_min
     h_hi = params.joint_position_max - q_arm
     normal = jnp.concatenate(
-        [jnp.zeros((6, 2), q_arm.dtype), jnp.eye(6, dtype=q_arm.dtype)], axis=1
+        [jnp.zeros((N_JOINTS, N_WHEELS), q_arm.dtype), jnp.eye(N_JOINTS, dtype=q_arm.dtype)],
+        axis=1,
     )
     return Rows(
         normal=normal,
         lower=-params.gain_joint_limits * h_lo,
         upper=params.gain_joint_limits * h_hi,
         value=jnp.minimum(h_lo, h_hi),
-        weight=jnp.broadcast_to(params.weight_joint_limits, (6,)),
-        mask=jnp.broadcast_to(jnp.asarray(params.enable_joint_limits), (6,)),
+        weight=jnp.broadcast_to(params.weight_joint_limits, (N_JOINTS,)),
+        mask=jnp.broadcast_to(jnp.asarray(params.enable_joint_limits), (N_JOINTS,)),
     )

@@ -7,9 +7,10 @@ One control step (`step`) turns a sensor reading into wheel and joint speed comm
     qdot = argmin ||qdot - qdot_adm||_W^2 + sum_m l_m delta_m^2   s.t. the rows
     tank  T <- min(T_max, T + dt F_e . J_m qdot)
 
-The QP's variables are x = (qdot (8,), delta (k,)), one slack per CBF row:
-P = diag(2 W, 2 l), q = (-2 W qdot_adm, 0); rows `normal . qdot + delta` for the CBFs
-and `dt F_e^T J_m qdot` (no slack) for the tank; the speed limits are the box on qdot.
+`Params` composes the parameters of the components, each declared and validated in its
+own module: `admittance.AdmittanceParams`, `tank.TankParams`, `barriers.BarrierParams`,
+`problem.MotionParams` (the QP's cost weights and speed limits). The QP itself is built
+in `problem`.
 
 Discrete-time and design choices (see also `admittance`, `barriers`, `tank`):
 - The admittance is integrated on its own (the paper's virtual dynamics): the QP's
@@ -17,12 +18,7 @@ Discrete-time and design choices (see also `admittance`, `barriers`, `tank`):
   (an anti-windup) was tried and rejected: when a speed bound binds, the joint-space
   cost's compromise has spurious angular components, which the admittance then keeps
   as its own velocity. The admittance is damped, so it cannot wind up beyond F / D.
-- qdot_adm is the W-weighted damped pseudo-inverse, argmin ||qdot||_W subject to
-  J_m qdot = xd_a: W (`qdot_weight`) both sets the QP's cost and shares the motion
-  between base and arm. With W = I it is the paper's plain J_m^+ xd_a; the plain
-  pseudo-inverse favours the arm about 250-fold (a wheel rad/s moves the tool by
-  r = 0.0625 m/s, an arm rad/s by about 1 m/s), so the default weights the wheels by
-  r^2 / 2 to let the base carry the load.
+- qdot_adm is the W-weighted damped pseudo-inverse (see `problem`).
 - Faults: a non-finite observation, or a QP that did not reach its exact solution,
   gives a zero command (which keeps every barrier and the tank as they are), leaves the
   admittance and tank state unchanged, and sets `Info.fault` (bit flags below). The
@@ -32,15 +28,16 @@ Discrete-time and design choices (see also `admittance`, `barriers`, `tank`):
 from __future__ import annotations
 
 import dataclasses
-from typing import NamedTuple
+from typing import ClassVar, NamedTuple
 
 import jax
 import jax.numpy as jnp
 import numpy as np
 
-from jaxwbc.control import admittance, barriers, kinematics, qp, tank
-from jaxwbc.control.pytree import as_dtype, static_field
-from jaxwbc.control.robot import Robot
+from jaxwbc.control import admittance, barriers, kinematics, linalg, problem, qp, tank
+from jaxwbc.control.fields import ParamGroup, group
+from jaxwbc.control.pytree import as_dtype
+from jaxwbc.control.robot import N_JOINTS, N_QDOT, N_TWIST, N_WHEELS, Robot
 from jaxwbc.errors import ConfigError
 
 FAULT_NONE = 0
@@ -49,215 +46,132 @@ FAULT_NON_FINITE_OBSERVATION = 1
 FAULT_QP = 2
 """The QP returned a status other than SOLVED (see `Info.qp_status`)."""
 
-QP_OPTIONS = qp.Options(max_iter=60)
 
-_LINEAR, _ANGULAR = slice(0, 3), slice(3, 6)
-
-
-@jax.tree_util.register_dataclass
-@dataclasses.dataclass(frozen=True)
+@group
 class Params:
     """Every tunable of the controller (a pytree: `vmap` and `grad` reach each leaf).
 
-    Task axes are (x, y, z, roll, pitch, yaw) of the tool twist in the world frame.
-    Fields with a leading batch axis (for sweeps) are accepted by `validate`.
+    One parameter group per component, each declared once in its own module (default,
+    shape, unit, allowed range):
 
-    Attributes:
-        mass_default: (6,) M_f, kg (linear) and kg m^2 (angular). Paper: 4 kg.
-        damping_default: (6,) D_f, N s/m and N m s/rad. Paper: 20 N s/m.
-        alpha_a: () damping decrease per |xdd| when accelerating, N s^3/m^2.
-        alpha_d: () damping increase per |xdd| when decelerating, N s^3/m^2.
-        beta: () in (0, 1): the decelerating M/D ratio tends to (1 - beta) M_f/D_f.
-        eta: () > 0, smoothness of that change, per unit of damping change.
-        mass_min, mass_max: (6,) clamp of the adapted mass.
-        damping_min, damping_max: (6,) clamp of the adapted damping (damping_min > 0).
-        tank_energy_min: () eps, J: lower bound of the tank energy.
-        tank_energy_init: () J, energy at `init`.
-        tank_energy_max: () J, energy above it is not stored.
-        gain_safety, gain_inner_cylinder, gain_outer_cylinder, gain_joint_limits: ()
-            CBF gains gamma (1/s) of the class-K functions gamma h.
-        weight_safety, weight_inner_cylinder, weight_outer_cylinder, weight_joint_limits:
-            () slack weights l_m (priorities: larger is stiffer).
-        safety_distance: () D_min, m: least plank-obstacle distance. Paper: 0.3 m.
-        inner_radius: () R1, m: the tool stays outside this cylinder about the arm base.
-        outer_radius: () R2, m: the tool stays inside this one (R1 < R2).
-        joint_position_min, joint_position_max: (6,) rad.
-        joint_speed_max: (6,) rad/s; wheel_speed_max: () rad/s.
-        qdot_weight: (8,) W of the cost ||qdot - qdot_adm||_W^2 (wheels, then joints),
-            also the metric of the pseudo-inverse that shares motion between them.
-        enable_safety, enable_inner_cylinder, enable_outer_cylinder,
-        enable_joint_limits: static bools; a disabled task's rows are masked.
-        safety_arm_only: static bool: the paper's arm-only safety row instead of the
-            full-Jacobian one (see `barriers.plank_safety` for why that is not the
-            default).
+        params.admittance  admittance.AdmittanceParams  M_f, D_f, alpha_a, alpha_d, beta, eta,
+                                                        and the clamps of M and D
+        params.tank        tank.TankParams              energy_min (eps), energy_init, energy_max
+        params.barriers    barriers.BarrierParams       CBF gains, slack weights, D_min, R1, R2,
+                                                        joint ranges, enable_* switches
+        params.motion      problem.MotionParams         qdot_weight W, joint and wheel speed
+                                                        limits
+
+    Every field also has a flat name, unique across the groups, which sweep and tuning
+    specs, parameter files and `default` / `replace` accept: the field's own name
+    (`alpha_a`, `inner_radius`, `qdot_weight`), or with the group's prefix
+    (`tank_energy_min`); the dotted form `admittance.alpha_a` is accepted too. Leaves may
+    carry a leading batch axis (a sweep's settings): `validate` checks each setting.
+
+    Examples:
+        >>> import jaxwbc
+        >>> params = jaxwbc.Params.default(alpha_a=5.0)
+        >>> float(params.admittance.alpha_a), float(params.get("tank_energy_min"))
+        (5.0, 0.5)
     """
 
-    mass_default: jax.Array
-    damping_default: jax.Array
-    alpha_a: jax.Array
-    alpha_d: jax.Array
-    beta: jax.Array
-    eta: jax.Array
-    mass_min: jax.Array
-    mass_max: jax.Array
-    damping_min: jax.Array
-    damping_max: jax.Array
-    tank_energy_min: jax.Array
-    tank_energy_init: jax.Array
-    tank_energy_max: jax.Array
-    gain_safety: jax.Array
-    gain_inner_cylinder: jax.Array
-    gain_outer_cylinder: jax.Array
-    gain_joint_limits: jax.Array
-    weight_safety: jax.Array
-    weight_inner_cylinder: jax.Array
-    weight_outer_cylinder: jax.Array
-    weight_joint_limits: jax.Array
-    safety_distance: jax.Array
-    inner_radius: jax.Array
-    outer_radius: jax.Array
-    joint_position_min: jax.Array
-    joint_position_max: jax.Array
-    joint_speed_max: jax.Array
-    wheel_speed_max: jax.Array
-    qdot_weight: jax.Array
-    enable_safety: bool = static_field(True)
-    enable_inner_cylinder: bool = static_field(True)
-    enable_outer_cylinder: bool = static_field(True)
-    enable_joint_limits: bool = static_field(True)
-    safety_arm_only: bool = static_field(False)
+    admittance: admittance.AdmittanceParams
+    tank: tank.TankParams
+    barriers: barriers.BarrierParams
+    motion: problem.MotionParams
+
+    GROUPS: ClassVar[dict[str, type[ParamGroup]]] = {
+        "admittance": admittance.AdmittanceParams,
+        "tank": tank.TankParams,
+        "barriers": barriers.BarrierParams,
+        "motion": problem.MotionParams,
+    }
+
+    @classmethod
+    def names(cls) -> dict[str, tuple[str, str]]:
+        """{flat name: (group, field)} of every field, arrays and flags."""
+        return {
+            f"{group_type.prefix}{field}": (group_name, field)
+            for group_name, group_type in cls.GROUPS.items()
+            for field in (*group_type.declarations(), *group_type.flags())
+        }
+
+    @classmethod
+    def scalar_names(cls) -> tuple[str, ...]:
+        """The flat names of the scalar array fields (what a sweep may vary)."""
+        return tuple(
+            f"{group_type.prefix}{field}"
+            for group_type in cls.GROUPS.values()
+            for field, declaration in group_type.declarations().items()
+            if declaration.shape == ()
+        )
+
+    @classmethod
+    def resolve(cls, name: str, value: object = None) -> tuple[str, str]:
+        """(group, field) of a flat or dotted name; an unknown name raises `ConfigError`."""
+        names = cls.names()
+        if name in names:
+            return names[name]
+        group_name, _, field = name.partition(".")
+        group_type = cls.GROUPS.get(group_name)
+        if group_type is not None and (
+            field in group_type.declarations() or field in group_type.flags()
+        ):
+            return group_name, field
+        raise ConfigError(f"Params.{name}", value, "not a field of Params")
+
+    @classmethod
+    def flat_name(cls, group_name: str, field: str) -> str:
+        return f"{cls.GROUPS[group_name].prefix}{field}"
 
     @classmethod
     def default(cls, dtype=None, **overrides) -> Params:
-        """The paper's setting (validated); keyword arguments override fields.
+        """The paper's setting (validated); keyword arguments (flat names) override fields.
 
-        The paper gives M_f = 4 kg, D_f = 20 N s/m and D_min = 0.3 m. The rest is ours:
-        - angular M_f = 10 kg m^2, D_f = 50 N m s/rad (same 0.2 s ratio as the linear
-          axes): a 10 N sideways pull at the far end of the 2.5 m plank (25 N m) turns
-          it at 0.5 rad/s, a walking-pace turn;
-        - alpha_a = 10, alpha_d = 20 N s^3/m^2, beta = 0.5, eta = 0.2 (Lecours et al.
-          2012 report gains of this order): a desired acceleration of 1 m/s^2
-          halves the damping when speeding up and doubles it when stopping;
-        - mass and damping may vary between 1/4 and 4 times their defaults;
-        - tank: eps = 0.5 J, 5 J at start, 10 J at most;
-        - CBF gains 2/s (safety) and 5/s (cylinders, joints), slack weights 1e4
-          (safety, joints) and 1e3 (cylinders): safety first;
-        - R1 = 0.35 m, R2 = 1.1 m (UR10e reach 1.3 m); UR10e joint ranges (+-2 pi,
-          elbow +-pi) and speed limits (2.09 rad/s base and shoulder, 3.14 rad/s
-          others); wheels 24 rad/s (MiR100 top speed 1.5 m/s at r = 0.0625 m).
+        The defaults and their sources are in each group's declaration (its class
+        docstring): `AdmittanceParams`, `TankParams`, `BarrierParams`, `MotionParams`.
         """
-        dtype = dtype or jnp.result_type(float)
-        values = {
-            "mass_default": [4.0, 4.0, 4.0, 10.0, 10.0, 10.0],
-            "damping_default": [20.0, 20.0, 20.0, 50.0, 50.0, 50.0],
-            "alpha_a": 10.0,
-            "alpha_d": 20.0,
-            "beta": 0.5,
-            "eta": 0.2,
-            "mass_min": [1.0, 1.0, 1.0, 2.5, 2.5, 2.5],
-            "mass_max": [16.0, 16.0, 16.0, 40.0, 40.0, 40.0],
-            "damping_min": [5.0, 5.0, 5.0, 12.5, 12.5, 12.5],
-            "damping_max": [80.0, 80.0, 80.0, 200.0, 200.0, 200.0],
-            "tank_energy_min": 0.5,
-            "tank_energy_init": 5.0,
-            "tank_energy_max": 10.0,
-            "gain_safety": 2.0,
-            "gain_inner_cylinder": 5.0,
-            "gain_outer_cylinder": 5.0,
-            "gain_joint_limits": 5.0,
-            "weight_safety": 1e4,
-            "weight_inner_cylinder": 1e3,
-            "weight_outer_cylinder": 1e3,
-            "weight_joint_limits": 1e4,
-            "safety_distance": 0.3,
-            "inner_radius": 0.35,
-            "outer_radius": 1.1,
-            "joint_position_min": [
-                -2 * np.pi,
-                -2 * np.pi,
-                -np.pi,
-                -2 * np.pi,
-                -2 * np.pi,
-                -2 * np.pi,
-            ],
-            "joint_position_max": [2 * np.pi, 2 * np.pi, np.pi, 2 * np.pi, 2 * np.pi, 2 * np.pi],
-            "joint_speed_max": [2.0944, 2.0944, 3.1416, 3.1416, 3.1416, 3.1416],
-            "wheel_speed_max": 24.0,
-            "qdot_weight": [0.002, 0.002, 1.0, 1.0, 1.0, 1.0, 1.0, 1.0],
+        by_group = {name: {} for name in cls.GROUPS}
+        for name, value in overrides.items():
+            group_name, field = cls.resolve(name, value)
+            by_group[group_name][field] = value
+        groups = {}
+        for group_name, group_type in cls.GROUPS.items():
+            groups[group_name] = group_type.build(dtype, **by_group[group_name])
+        return cls(**groups).validate()
+
+    def get(self, name: str):
+        """The leaf (or flag) of a flat or dotted name."""
+        group_name, field = self.resolve(name)
+        return getattr(getattr(self, group_name), field)
+
+    def replace(self, **changes) -> Params:
+        """A copy with fields changed (flat or dotted names); not validated, so that it
+        also works on traced values: call `validate` on concrete ones."""
+        by_group = {}
+        for name, value in changes.items():
+            group_name, field = self.resolve(name, value)
+            by_group.setdefault(group_name, {})[field] = value
+        groups = {
+            group_name: dataclasses.replace(getattr(self, group_name), **fields)
+            for group_name, fields in by_group.items()
         }
-        flags = {f.name for f in dataclasses.fields(cls) if f.metadata.get("static")}
-        unknown = set(overrides) - set(values) - flags
-        if unknown:
-            name = sorted(unknown)[0]
-            raise ConfigError(f"Params.{name}", overrides[name], "not a field of Params")
-        arrays = {
-            name: as_dtype(overrides.get(name, value), dtype) for name, value in values.items()
-        }
-        return cls(**arrays, **{k: v for k, v in overrides.items() if k in flags}).validate()
+        return dataclasses.replace(self, **groups)
+
+    def flat(self) -> dict[str, object]:
+        """{flat name: leaf or flag} of every field."""
+        return {name: self.get(name) for name in self.names()}
 
     def validate(self) -> Params:
-        """Check every field eagerly, in Python; raise `ConfigError` naming the field.
-
-        Leaves may carry leading batch axes (a sweep's batch of settings): each setting
-        is checked. Traced leaves (inside jit) are skipped: validate before tracing.
-        """
-        leaves = {f.name: getattr(self, f.name) for f in dataclasses.fields(self)}
-        if any(isinstance(v, jax.core.Tracer) for v in leaves.values()):
-            return self
-        shapes = {
-            "mass_default": (6,), "damping_default": (6,), "mass_min": (6,),
-            "mass_max": (6,), "damping_min": (6,), "damping_max": (6,),
-            "joint_position_min": (6,), "joint_position_max": (6,),
-            "joint_speed_max": (6,), "qdot_weight": (8,),
-        }  # fmt: skip
-        v = {}
-        for f in dataclasses.fields(self):
-            if f.metadata.get("static"):
-                if not isinstance(leaves[f.name], bool):
-                    raise ConfigError(f"Params.{f.name}", leaves[f.name], "must be a bool")
-                continue
-            value = np.asarray(leaves[f.name], dtype=np.float64)
-            shape = shapes.get(f.name, ())
-            if value.shape[value.ndim - len(shape) :] != shape or value.ndim < len(shape):
-                raise ConfigError(f"Params.{f.name}", value.shape, f"shape must end in {shape}")
-            if not np.all(np.isfinite(value)):
-                raise ConfigError(f"Params.{f.name}", value.tolist(), "must be finite")
-            v[f.name] = value
-
-        def require(name, ok, allowed):
-            if not np.all(ok):
-                raise ConfigError(f"Params.{name}", _worst(v[name], ok), allowed)
-
-        for name in ("mass_default", "damping_default", "mass_min", "damping_min", "eta",
-                     "gain_safety", "gain_inner_cylinder", "gain_outer_cylinder",
-                     "gain_joint_limits", "weight_safety", "weight_inner_cylinder",
-                     "weight_outer_cylinder", "weight_joint_limits", "safety_distance",
-                     "inner_radius", "joint_speed_max", "wheel_speed_max", "qdot_weight",
-                     "tank_energy_min"):  # fmt: skip
-            require(name, v[name] > 0, "must be > 0")
-        for name in ("alpha_a", "alpha_d"):
-            require(name, v[name] >= 0, "must be >= 0")
-        require("beta", (v["beta"] > 0) & (v["beta"] < 1), "must be in (0, 1)")
-        require("mass_max", v["mass_max"] >= v["mass_default"], "must be >= mass_default")
-        require("mass_min", v["mass_min"] <= v["mass_default"], "must be <= mass_default")
-        require("damping_max", v["damping_max"] >= v["damping_default"],
-                "must be >= damping_default")  # fmt: skip
-        require("damping_min", v["damping_min"] <= v["damping_default"],
-                "must be <= damping_default")  # fmt: skip
-        require("tank_energy_init", v["tank_energy_init"] > v["tank_energy_min"],
-                "must be > tank_energy_min (eps)")  # fmt: skip
-        require("tank_energy_max", v["tank_energy_max"] >= v["tank_energy_init"],
-                "must be >= tank_energy_init")  # fmt: skip
-        require("outer_radius", v["outer_radius"] > v["inner_radius"],
-                "must be > inner_radius (R1 < R2)")  # fmt: skip
-        require("joint_position_max", v["joint_position_max"] > v["joint_position_min"],
-                "must be > joint_position_min")  # fmt: skip
+        """Check every field eagerly, in Python; raise `ConfigError` naming the field
+        by its flat name (`Params.beta`). Traced leaves are skipped."""
+        for group_name, group_type in self.GROUPS.items():
+            value = getattr(self, group_name)
+            if not isinstance(value, group_type):
+                raise ConfigError(f"Params.{group_name}", type(value).__name__,
+                                  f"must be a {group_type.__name__}")  # fmt: skip
+            value.validate("Params.", lambda field, p=group_type.prefix: f"{p}{field}")
         return self
-
-
-def _worst(value: np.ndarray, ok: np.ndarray):
-    """The first offending entry, so the message shows a value and not a whole batch."""
-    return np.broadcast_to(value, np.shape(ok))[~np.asarray(ok)].ravel()[0].item()
 
 
 class Observation(NamedTuple):
@@ -285,10 +199,22 @@ class Observation(NamedTuple):
         max_obstacles: int = 4,
         dtype=None,
     ) -> Observation:
-        """Build an observation, padding obstacles to `max_obstacles` masked slots."""
+        """Build an observation, padding obstacles to `max_obstacles` masked slots.
+
+        Every argument is checked eagerly: a wrong shape or a non-number raises
+        `ConfigError` naming the field (`Observation.q_arm`), its shape and the one
+        expected. Non-finite values are accepted here: at run time they are what the
+        step's fault flag is for.
+        """
         dtype = dtype or jnp.result_type(float)
-        points = np.zeros((0, 3)) if obstacles is None else np.asarray(obstacles, np.float64)
-        count = points.shape[0]
+        if (
+            not isinstance(max_obstacles, int)
+            or isinstance(max_obstacles, bool)
+            or max_obstacles < 1
+        ):
+            raise ConfigError("Observation.max_obstacles", max_obstacles, "an int >= 1")
+        points = np.zeros((0, 3)) if obstacles is None else _numbers("obstacles", obstacles)
+        count = points.shape[0] if points.ndim == 2 else -1
         if points.ndim != 2 or points.shape[1] != 3 or count > max_obstacles:
             raise ConfigError(
                 "Observation.obstacles", points.shape, f"shape (k, 3) with k <= {max_obstacles}"
@@ -297,18 +223,35 @@ class Observation(NamedTuple):
         padded[:count] = points
         velocities = np.zeros((max_obstacles, 3))
         if obstacle_velocities is not None:
-            velocities[:count] = np.asarray(obstacle_velocities, np.float64)
+            velocities[:count] = _shaped("obstacle_velocities", obstacle_velocities, (count, 3))
         mask = np.zeros(max_obstacles, bool)
-        mask[:count] = True if obstacle_mask is None else np.asarray(obstacle_mask, bool)
+        if obstacle_mask is None:
+            mask[:count] = True
+        else:
+            mask[:count] = _shaped("obstacle_mask", obstacle_mask, (count,)) != 0
         return cls(
-            wrench=as_dtype(wrench, dtype),
-            base_pose=as_dtype(base_pose, dtype),
-            q_arm=as_dtype(q_arm, dtype),
+            wrench=as_dtype(_shaped("wrench", wrench, (N_TWIST,)), dtype),
+            base_pose=as_dtype(_shaped("base_pose", base_pose, (3,)), dtype),
+            q_arm=as_dtype(_shaped("q_arm", q_arm, (N_JOINTS,)), dtype),
             obstacles=as_dtype(padded, dtype),
             obstacle_velocities=as_dtype(velocities, dtype),
             obstacle_mask=jnp.asarray(mask),
-            time=as_dtype(time, dtype),
+            time=as_dtype(_shaped("time", time, ()), dtype),
         )
+
+
+def _numbers(field: str, value) -> np.ndarray:
+    try:
+        return np.asarray(value, dtype=np.float64)
+    except (TypeError, ValueError):
+        raise ConfigError(f"Observation.{field}", value, "must be numbers") from None
+
+
+def _shaped(field: str, value, shape: tuple[int, ...]) -> np.ndarray:
+    array = _numbers(field, value)
+    if array.shape != shape:
+        raise ConfigError(f"Observation.{field}", array.shape, f"shape must be {shape}")
+    return array
 
 
 class State(NamedTuple):
@@ -319,7 +262,7 @@ class State(NamedTuple):
     mass: jax.Array  # (6,) current adapted M
     damping: jax.Array  # (6,) current adapted D
     tank_energy: jax.Array  # () J
-    qdot: jax.Array  # (8,) rad/s: the last command (wheels, then joints)
+    qdot: jax.Array  # (N_QDOT,) rad/s: the last command (wheels, then joints)
     qp: qp.Solution  # last QP solution: the warm start of the next solve
     time: jax.Array  # () s: time of the last observation
 
@@ -327,8 +270,8 @@ class State(NamedTuple):
 class Command(NamedTuple):
     """Velocity set-points for the low-level controllers."""
 
-    wheel_speeds: jax.Array  # (2,) rad/s: left, right
-    joint_speeds: jax.Array  # (6,) rad/s
+    wheel_speeds: jax.Array  # (N_WHEELS,) rad/s: left, right
+    joint_speeds: jax.Array  # (N_JOINTS,) rad/s
 
 
 class Info(NamedTuple):
@@ -339,7 +282,7 @@ class Info(NamedTuple):
     h_inner_cylinder: jax.Array  # () m^2
     h_outer_cylinder: jax.Array  # () m^2
     h_joint_limits: jax.Array  # (6,) rad: margin to the nearer joint limit
-    slack: jax.Array  # (k + 8,) slacks in the order safety, cylinders, joints
+    slack: jax.Array  # (k + 2 + N_JOINTS,) slacks: safety, cylinders, joints
     tank_energy: jax.Array  # () J after the step
     tank_clipped: jax.Array  # () J cut off at T_max this step
     power: jax.Array  # () W: F_e . J_m qdot
@@ -347,40 +290,30 @@ class Info(NamedTuple):
     mass: jax.Array  # (6,)
     damping: jax.Array  # (6,)
     admittance_velocity: jax.Array  # (6,) xd_a before the QP
-    qdot_admittance: jax.Array  # (8,) J_m^+ xd_a
+    qdot_admittance: jax.Array  # (N_QDOT,) J_m^+ xd_a
     qp_status: jax.Array  # () int32: a `qp` status code
     qp_iterations: jax.Array  # () int32
     fault: jax.Array  # () int32: FAULT_* bit flags, 0 when the step is healthy
 
 
-def _qp_size(obs: Observation) -> tuple[int, int]:
-    k = obs.obstacles.shape[0] + 2 + 6
-    return 8 + k, k + 1
+def _cbf_rows(obs: Observation) -> int:
+    """CBF rows of the QP: one per obstacle slot, the two cylinders, one per joint."""
+    return obs.obstacles.shape[0] + 2 + N_JOINTS
 
 
 def init(params: Params, robot: Robot, obs: Observation) -> State:
     """Controller state at rest: default M and D, the initial tank energy."""
     del robot  # the state's shapes depend only on the observation's
     dtype = obs.wrench.dtype
-    n, m = _qp_size(obs)
-    zeros6 = jnp.zeros((6,), dtype)
-    empty = qp.Solution(
-        x=jnp.zeros((n,), dtype),
-        y=jnp.zeros((m,), dtype),
-        y_box=jnp.zeros((n,), dtype),
-        active=jnp.zeros((m,), jnp.int32),
-        active_box=jnp.zeros((n,), jnp.int32),
-        status=jnp.asarray(qp.SOLVED, jnp.int32),
-        iterations=jnp.asarray(0, jnp.int32),
-    )
+    zeros = jnp.zeros((N_TWIST,), dtype)
     return State(
-        velocity=zeros6,
-        acceleration=zeros6,
-        mass=jnp.asarray(params.mass_default, dtype),
-        damping=jnp.asarray(params.damping_default, dtype),
-        tank_energy=jnp.asarray(params.tank_energy_init, dtype),
-        qdot=jnp.zeros((8,), dtype),
-        qp=empty,
+        velocity=zeros,
+        acceleration=zeros,
+        mass=jnp.asarray(params.admittance.mass_default, dtype),
+        damping=jnp.asarray(params.admittance.damping_default, dtype),
+        tank_energy=jnp.asarray(params.tank.energy_init, dtype),
+        qdot=jnp.zeros((N_QDOT,), dtype),
+        qp=problem.empty_solution(_cbf_rows(obs), dtype),
         time=jnp.asarray(obs.time, dtype),
     )
 
@@ -423,55 +356,37 @@ def step(
         (0, True)
     """
     obs, finite = _sanitise(obs)
-    dtype = obs.wrench.dtype
     kin = kinematics.whole_body(robot, obs.base_pose, obs.q_arm)
     J = kin.jacobian
 
-    adapted = admittance.adapt(params, state.velocity, obs.wrench)
+    adapted = admittance.adapt(params.admittance, state.velocity, obs.wrench)
     velocity_a, acceleration = admittance.integrate(
         adapted.mass, adapted.damping, state.velocity, obs.wrench, dt
     )
-    weight = jnp.asarray(params.qdot_weight, dtype)
-    scale = jax.lax.rsqrt(weight)
-    qdot_adm = scale * kinematics.mm(kinematics.damped_pinv(J * scale[None, :]), velocity_a)
+    qdot_adm = problem.admittance_qdot(params.motion, J, velocity_a)
 
     safety, distance = barriers.plank_safety(
-        params,
+        params.barriers,
         robot,
         kin,
         obs.obstacles,
         obs.obstacle_velocities,
         obs.obstacle_mask,
-        state.qdot[:2],
+        state.qdot[:N_WHEELS],
     )
-    cylinders = barriers.workspace_cylinders(params, kin)
-    joints = barriers.joint_limits(params, obs.q_arm)
+    cylinders = barriers.workspace_cylinders(params.barriers, kin)
+    joints = barriers.joint_limits(params.barriers, obs.q_arm)
     rows = barriers.stack(safety, cylinders, joints)
-    k = rows.lower.shape[0]
-    tank_normal, tank_lower = tank.passivity_row(params, state.tank_energy, obs.wrench, J, dt)
-
-    inf = jnp.asarray(jnp.inf, dtype)
-    A = jnp.concatenate(
-        [
-            jnp.concatenate([rows.normal, jnp.eye(k, dtype=dtype)], axis=1),
-            jnp.concatenate([tank_normal, jnp.zeros((k,), dtype)])[None, :],
-        ]
+    tank_normal, tank_lower = tank.passivity_row(params.tank, state.tank_energy, obs.wrench, J, dt)
+    solution = problem.solve(
+        problem.assemble(params.motion, rows, tank_normal, tank_lower, qdot_adm), state.qp
     )
-    lower = jnp.concatenate([rows.lower, tank_lower[None]])
-    upper = jnp.concatenate([rows.upper, inf[None]])
-    P = 2 * jnp.concatenate([weight, jnp.asarray(rows.weight, dtype)])
-    q = jnp.concatenate([-2 * weight * qdot_adm, jnp.zeros((k,), dtype)])
-    speed_max = jnp.concatenate(
-        [jnp.broadcast_to(params.wheel_speed_max, (2,)), params.joint_speed_max]
-    ).astype(dtype)
-    box = jnp.concatenate([speed_max, jnp.full((k,), inf)])
-    solution = qp.solve(P, q, A, lower, upper, -box, box, warm_start=state.qp, options=QP_OPTIONS)
 
     healthy = finite & (solution.status == qp.SOLVED)
-    qdot = jnp.where(healthy, solution.x[:8], 0.0)
-    twist = kinematics.mm(J, qdot)
+    qdot = jnp.where(healthy, solution.x[:N_QDOT], 0.0)
+    twist = linalg.mm(J, qdot)
     power = jnp.sum(obs.wrench * twist)
-    energy, clipped = tank.update(params, state.tank_energy, power, dt)
+    energy, clipped = tank.update(params.tank, state.tank_energy, power, dt)
 
     keep = lambda new, old: jnp.where(healthy, new, old)  # noqa: E731
     new_state = State(
@@ -493,7 +408,7 @@ def step(
         h_inner_cylinder=cylinders.value[0],
         h_outer_cylinder=cylinders.value[1],
         h_joint_limits=joints.value,
-        slack=jnp.where(healthy, solution.x[8:], 0.0),
+        slack=jnp.where(healthy, solution.x[N_QDOT:], 0.0),
         tank_energy=new_state.tank_energy,
         tank_clipped=jnp.where(healthy, clipped, 0.0),
         power=jnp.where(healthy, power, 0.0),
@@ -506,4 +421,4 @@ def step(
         qp_iterations=solution.iterations,
         fault=fault.astype(jnp.int32),
     )
-    return Command(wheel_speeds=qdot[:2], joint_speeds=qdot[2:]), new_state, info
+    return Command(wheel_speeds=qdot[:N_WHEELS], joint_speeds=qdot[N_WHEELS:]), new_state, info

@@ -4,8 +4,8 @@ IO-SFL point, and the augmented Jacobian J_m = [H J_B, J_A] of the paper.
 Joint-space velocity ordering everywhere: qdot = (w_l, w_r, qd_1, ..., qd_6) — left and
 right wheel speeds (rad/s), then the six arm joint speeds (rad/s).
 
-Wheel convention (DESIGN.md): forward speed v = r (w_r + w_l) / 2 and yaw rate
-w = r (w_r - w_l) / L, yaw counter-clockwise positive. The paper's base Jacobian
+Wheel convention (the project's, in every module): forward speed v = r (w_r + w_l) / 2
+and yaw rate w = r (w_r - w_l) / L, yaw counter-clockwise positive. The paper's base Jacobian
 (eq. jac_diff_drive) has yaw row (r/L, -r/L), i.e. w = r (w_l - w_r) / L: with the
 paper's numbering the left wheel turns the base clockwise. Its IO-SFL Jacobian J_B is
 consistent with its own sign; ours is the same matrix with the wheel labels swapped,
@@ -25,26 +25,12 @@ from typing import NamedTuple
 import jax
 import jax.numpy as jnp
 
+from jaxwbc.control.linalg import mm
 from jaxwbc.control.robot import Robot
 
 # Below this smallest singular value (in the mixed units of J_m) the pseudo-inverse is
 # damped. It is also the bound: ||damped_pinv(J)||_2 <= 1 / PINV_THRESHOLD.
 PINV_THRESHOLD = 0.05
-
-
-def mm(a: jax.Array, b: jax.Array) -> jax.Array:
-    """a @ b for the small matrices and vectors of this package, as multiply-and-sum.
-
-    XLA on CPU runs each `dot` as a separate library call of about a microsecond, and
-    batches of tiny dots under `vmap` about ten times slower than the same arithmetic
-    written elementwise, which XLA fuses with its neighbours (measured: a chain of
-    eight 4x4 products at batch 1024 took 1.17 ms as dots, 0.11 ms this way).
-    """
-    if a.ndim == 1:
-        return jnp.sum(a[:, None] * b, axis=0)
-    if b.ndim == 1:
-        return jnp.sum(a * b[None, :], axis=1)
-    return jnp.sum(a[:, :, None] * b[None, :, :], axis=1)
 
 
 def rot_z(angle: jax.Array) -> jax.Array:

@@ -82,6 +82,7 @@ import jax.numpy as jnp
 import numpy as np
 from jax import lax
 
+from jaxwbc.control import linalg
 from jaxwbc.errors import ConfigError
 
 __all__ = [
@@ -203,20 +204,6 @@ class _State(NamedTuple):
     status: jax.Array  # () int32: _RUNNING until one of the module status codes
 
 
-def _dot(a, b):
-    # Elementwise product + reduction instead of `@`: under vmap it stays one fused
-    # loop over the batch instead of thousands of tiny batched-matmul calls.
-    return jnp.sum(a * b, axis=-1)
-
-
-def _matvec(M, v):
-    return jnp.sum(M * v[None, :], axis=1)
-
-
-def _rmatvec(M, v):
-    return jnp.sum(M * v[:, None], axis=0)
-
-
 class _Rows(NamedTuple):
     """The constraint rows in the scaled space: m general rows, then nb unit rows."""
 
@@ -251,7 +238,7 @@ def _step(rows: _Rows, z0, *, nb, dep_tol, max_iter, st: _State) -> _State:
     # Choose the most violated row (violation over row norm, so scaling a row does not
     # change the order); rows in the working set are excluded so rounding noise on them
     # cannot re-add a dependent row.
-    w = _matvec(C, st.z)
+    w = linalg.mm(C, st.z)
     w = jnp.concatenate([w, st.z]) if nb else w
     v_lo = jnp.where(rows.lo - w > rows.thr_lo, (rows.lo - w) / rows.norm, 0.0)
     v_hi = jnp.where(w - rows.hi > rows.thr_hi, (w - rows.hi) / rows.norm, 0.0)
@@ -276,13 +263,13 @@ def _step(rows: _Rows, z0, *, nb, dep_tol, max_iter, st: _State) -> _State:
     n_p = p_sgn * c_p
     b_p = jnp.where(p_sgn > 0, rows.lo[p], -rows.hi[p])
     n_free = n_p * free
-    ru_g = _matvec(st.M, _matvec(C, n_free) * on_g)
-    ct_r = _rmatvec(C, ru_g)
+    ru_g = linalg.mm(st.M, linalg.mm(C, n_free) * on_g)
+    ct_r = linalg.mm(ru_g, C)
     d = (n_p - ct_r) * free
     ru = jnp.concatenate([ru_g, fix * (n_p - ct_r)]) if nb else ru_g
-    s = _dot(d, d)
+    s = linalg.dot(d, d)
     independent = s > dep_tol * rows.norm[p] ** 2
-    slack = _dot(n_p, st.z) - b_p
+    slack = linalg.dot(n_p, st.z) - b_p
     t2 = jnp.where(independent, -slack / jnp.where(independent, s, 1.0), inf)
     # Partial step: the first inequality multiplier (signed, >= 0) to reach zero.
     r = sgn * ru
@@ -316,10 +303,10 @@ def _step(rows: _Rows, z0, *, nb, dep_tol, max_iter, st: _State) -> _State:
     coef_add = 1.0 / jnp.where(add, s, 1.0)
     if nb:
         c_hat = C[:, jnp.clip(k - m, 0, n - 1)] * on_g
-        m_c = _matvec(st.M, c_hat)
+        m_c = linalg.mm(st.M, c_hat)
         box_drop = k >= m
         v_drop = jnp.where(box_drop, m_c, m_col)
-        den = jnp.where(box_drop, 1.0 + _dot(c_hat, m_c), m_col[jnp.clip(k, 0, m - 1)])
+        den = jnp.where(box_drop, 1.0 + linalg.dot(c_hat, m_c), m_col[jnp.clip(k, 0, m - 1)])
     else:
         v_drop = m_col
         den = m_col[k]
@@ -359,11 +346,11 @@ def _refine(rows: _Rows, z0, *, st: _State, nb, steps: int) -> _State:
     lam = st.lam[:m]
 
     def primal(lam):
-        z = z0 + _rmatvec(C, lam)
+        z = z0 + linalg.mm(lam, C)
         return z * (1.0 - fix) + b[m:] * fix if nb else z
 
     def residual(lam):
-        return (b[:m] - _matvec(C, primal(lam))) * on_g
+        return (b[:m] - linalg.mm(C, primal(lam))) * on_g
 
     # A step is kept only where it shrinks the residual: with a working set close to
     # dependent (float32, slack-dominated rows) the maintained inverse can be too
@@ -374,18 +361,18 @@ def _refine(rows: _Rows, z0, *, st: _State, nb, steps: int) -> _State:
     floor = 16 * eps * (1.0 + jnp.max(jnp.abs(b)) + jnp.max(rows.norm) * jnp.max(jnp.abs(z0)))
     res = residual(lam)
     for _ in range(steps):
-        cand = lam + _matvec(st.M, res)
+        cand = lam + linalg.mm(st.M, res)
         res_c = residual(cand)
         better = jnp.max(jnp.abs(res_c)) <= jnp.maximum(jnp.max(jnp.abs(res)), floor)
         lam = jnp.where(better, cand, lam)
         res = jnp.where(better, res_c, res)
     z = primal(lam)
     if nb:
-        lam = jnp.concatenate([lam, fix * (z - z0 - _rmatvec(C, lam))])
+        lam = jnp.concatenate([lam, fix * (z - z0 - linalg.mm(lam, C))])
     # Final check of every row at the returned point: a violation 1e3 times the
     # selection threshold means the working-set system was too ill-conditioned for
     # this precision.
-    w = _matvec(C, z)
+    w = linalg.mm(C, z)
     w = jnp.concatenate([w, z]) if nb else w
     off = jnp.any((rows.lo - w > 1e3 * rows.thr_lo) | (w - rows.hi > 1e3 * rows.thr_hi))
     status = jnp.where((st.status == SOLVED) & off, INACCURATE, st.status)
@@ -604,7 +591,7 @@ def _sanitize(bad, P, q, A, l, u, lb, ub):
 
 
 def _row_norms(C):
-    norm = jnp.sqrt(_dot(C, C))
+    norm = jnp.sqrt(linalg.dot(C, C))
     return jnp.where(norm > 0.0, norm, 1.0)
 
 

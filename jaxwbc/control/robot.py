@@ -28,6 +28,13 @@ import numpy as np
 from jaxwbc.control.pytree import as_dtype
 from jaxwbc.errors import ConfigError
 
+# The sizes every module shares: qdot is (left wheel, right wheel, six arm joints), the
+# task twist is (vx, vy, vz, wx, wy, wz) of the tool in the world frame.
+N_WHEELS = 2
+N_JOINTS = 6
+N_QDOT = N_WHEELS + N_JOINTS
+N_TWIST = 6
+
 
 @jax.tree_util.register_dataclass
 @dataclasses.dataclass(frozen=True)

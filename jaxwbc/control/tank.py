@@ -25,15 +25,31 @@ from __future__ import annotations
 import jax
 import jax.numpy as jnp
 
+from jaxwbc.control.fields import ParamGroup, group, param
 
-def passivity_row(params, energy, wrench, jacobian, dt) -> tuple[jax.Array, jax.Array]:
+
+@group
+class TankParams(ParamGroup):
+    """The tank's bounds (flat names `tank_energy_min`, ...): eps = 0.5 J, 5 J at the
+    start, 10 J at most."""
+
+    prefix = "tank_"
+
+    energy_min: jax.Array = param(0.5, unit="J", gt=0, doc="eps, the least energy (passivity)")
+    energy_init: jax.Array = param(5.0, unit="J", gt="energy_min", doc="the energy at `init`")
+    energy_max: jax.Array = param(
+        10.0, unit="J", ge="energy_init", doc="energy above it is not stored"
+    )
+
+
+def passivity_row(params: TankParams, energy, wrench, jacobian, dt) -> tuple[jax.Array, jax.Array]:
     """(normal (8,), lower ()) of the hard tank row normal . qdot >= lower."""
     normal = dt * jnp.sum(wrench[:, None] * jacobian, axis=0)
-    return normal, jnp.minimum(params.tank_energy_min - energy, 0.0)
+    return normal, jnp.minimum(params.energy_min - energy, 0.0)
 
 
-def update(params, energy, power, dt) -> tuple[jax.Array, jax.Array]:
+def update(params: TankParams, energy, power, dt) -> tuple[jax.Array, jax.Array]:
     """(new energy, energy cut off at T_max) after exchanging `power` (W) for dt."""
     filled = energy + dt * power
-    new_energy = jnp.minimum(filled, params.tank_energy_max)
+    new_energy = jnp.minimum(filled, params.energy_max)
     return new_energy, filled - new_energy

@@ -1,19 +1,17 @@
-"""`jaxwbc simulate`: one scenario, the paper's defaults vs the fixed admittance.
-
-Imports nothing heavier than argparse at import time: the CLI sets XLA flags before jax
-starts, so jax and the simulation modules are imported inside the handler.
-"""
+"""`jaxwbc simulate`: one scenario, the paper's defaults vs the fixed admittance."""
 
 from __future__ import annotations
 
 import argparse
 
+from jaxwbc.sim.plant import DEFAULT_PLANT, PLANTS
+
 LABELS = ("variable", "fixed")
 
 
-def add_parser(commands) -> None:
-    """Register `simulate` on the CLI's subparsers."""
-    parser = commands.add_parser(
+def add_parser(add_command) -> None:
+    """Register `simulate` with the CLI's `add_command`."""
+    parser = add_command(
         "simulate",
         help="closed-loop simulation of a scenario: default vs fixed admittance",
         description="Run a scenario (a TOML file, or a built-in name: corridor, obstacle, "
@@ -21,12 +19,16 @@ def add_parser(commands) -> None:
         "with the fixed admittance (M_f = 4 kg, D_f = 20 N s/m) side by side; print the "
         "metrics and write timeseries.npz, metrics.json and PNG figures to --out.",
     )
-    parser.add_argument("scenario", nargs="?", default="corridor", metavar="SCENARIO")
-    parser.add_argument("--plant", choices=("mjx", "kinematic"), default="mjx")
-    parser.add_argument("--out", default="simulate-out", metavar="DIR")
+    parser.add_argument("scenario", nargs="?", default="corridor", metavar="SCENARIO",
+                        help="a scenario TOML file or a built-in name")  # fmt: skip
+    parser.add_argument("--plant", choices=PLANTS, default=DEFAULT_PLANT,
+                        help="kinematic: perfect velocity tracking; mjx: MJX physics")  # fmt: skip
+    parser.add_argument("--out", default="simulate-out", metavar="DIR",
+                        help="output directory")  # fmt: skip
     parser.add_argument(
-        "--seed", type=int, default=None, help="randomise the operator with this seed"
-    )
+        "--seed", type=int, default=None,
+        help="randomise the operator with this seed (none: the nominal operator)",
+    )  # fmt: skip
     parser.add_argument("--no-plots", action="store_true", help="skip the PNG figures")
     parser.set_defaults(handler=run)
 
@@ -44,33 +46,33 @@ def run(args: argparse.Namespace) -> int:
     import jax
 
     jax.config.update("jax_enable_x64", True)
-    import dataclasses
-
     import jax.numpy as jnp
     import numpy as np
     from tqdm import tqdm
 
     import jaxwbc
-    from jaxwbc.sim import rollout as rollout_lib
+    from jaxwbc import files
+    from jaxwbc.sim import loop
     from jaxwbc.sim import scenario as scenario_lib
+    from jaxwbc.sim.plant import make_plant
 
     scenario = scenario_lib.load(args.scenario)
     robot = jaxwbc.Robot.mir100_ur10e()
-    plant = rollout_lib.make_plant(args.plant, robot)
+    plant = make_plant(args.plant, robot)
     params = jaxwbc.Params.default()
-    fixed = dataclasses.replace(params, alpha_a=jnp.asarray(0.0), alpha_d=jnp.asarray(0.0))
+    fixed = params.replace(alpha_a=jnp.asarray(0.0), alpha_d=jnp.asarray(0.0))
     batch = jax.tree.map(lambda a, b: jnp.stack([a, b]), params, fixed)
     key = None if args.seed is None else jax.random.key(args.seed)
 
     pieces = _pieces(scenario.n_log)
     per_piece = scenario.n_log // pieces
-    start = jax.jit(jax.vmap(lambda p: rollout_lib.start(scenario, p, plant, key, robot)))
+    start = jax.jit(jax.vmap(lambda p: loop.start(scenario, p, plant, key, robot)))
     advance = jax.jit(
         jax.vmap(
-            lambda p, c: rollout_lib.advance(scenario, p, plant, c, per_piece, robot),
+            lambda p, c: loop.advance(scenario, p, plant, c, per_piece, robot),
         )
     )
-    finish = jax.jit(jax.vmap(lambda c: rollout_lib.finish(scenario, c)))
+    finish = jax.jit(jax.vmap(lambda c: loop.finish(scenario, c)))
 
     print(
         f"simulate {scenario.name}: {scenario.duration:.1f} s at {1 / scenario.dt:.0f} Hz, "
@@ -105,7 +107,7 @@ def run(args: argparse.Namespace) -> int:
         for i, label in enumerate(LABELS)
     }
     arrays["obstacles"] = np.asarray(scenario.obstacles)[np.asarray(scenario.obstacle_mask)]
-    np.savez_compressed(out / "timeseries.npz", **arrays)
+    files.atomic_savez(out / "timeseries.npz", compressed=True, **arrays)
     summary = {
         "scenario": scenario.name,
         "plant": args.plant,
@@ -115,7 +117,7 @@ def run(args: argparse.Namespace) -> int:
         "effort_ratio_variable_over_fixed": effort,
         "metrics": table,
     }
-    (out / "metrics.json").write_text(json.dumps(summary, indent=2, default=_json_number))
+    files.atomic_write(out / "metrics.json", json.dumps(summary, indent=2, default=_json_number))
     if not args.no_plots:
         from jaxwbc.sim import plots
 

@@ -1,294 +1,97 @@
-"""Plants: what turns the controller's speed commands into motion and an F/T reading.
-
-Both plants have one interface (pytrees, pure JAX, `vmap`- and `grad`-able):
+"""The plant contract: what turns the controller's speed commands into motion and an
+F/T reading, written down once for every implementation.
 
     state = plant.init(base_pose, q_arm)
     sense = plant.observe(state)                       # Sense: poses and far-end motion
-    wrench = plant.wrench(state, sense, hand_force)    # (6,) what the controller reads
+    wrench = plant.wrench(state, sense, hand_force)    # (N_TWIST,) what the controller reads
     state = plant.step(state, command, hand_force, dt) # apply the command for dt
 
-`hand_force` (3,) is the operator's force on the plank's far end, world frame, held
-constant over the control period. The controller's wrench is world-frame force, then
+A plant is a pytree (a registered dataclass: its model and geometry are leaves, its
+indices static) and its state is a pytree, so the loop can `jit`, `vmap` and
+differentiate through it. `hand_force` (3,) is the operator's force on the plank's far
+end, world frame, held over the control period. The wrench is world-frame force, then
 torque about the tool point, with the plank's weight removed (a calibrated F/T).
 
-- `KinematicPlant`: the paper's assumption of perfect velocity tracking: joints
-  integrate q += dt qdot, the base moves on the exact unicycle arc, the plank is rigid
-  and massless for the sensor, so the reading is the hand force transported to the tool,
-  (F_h, (p_end - p_tool) x F_h), with no delay.
-- `MjxPlant`: the shipped MJCF in MuJoCo MJX (see `jaxwbc.sim.model`): base velocity
-  servos driven with the unicycle's world-frame velocity (v cos theta, v sin theta, w)
-  recomputed every physics substep, arm velocity servos, both with position feedback on
-  the integrated command (without it the soft wrist servos drift under the operator's
-  load: 0.15 m/s at the far end for a 5 N sideways pull at kv = 100 N m s/rad), the
-  hand force applied at the far end (`xfrc_applied` on the plank body), the physics
-  step as forward, sensor_acc (MJX skips it in a model without constraint rows, so the
-  F/T sensors would stay zero), implicitfast, and the reading from MuJoCo's own
-  `ft_force` / `ft_torque` sensors, rotated to the world and calibrated (plank weight
-  and its moment removed, from the model's plank mass and centre of mass). The reading
-  belongs to the state before the last physics step (as `mj_step` leaves it), i.e. one
-  2 ms step of sensor delay, and includes the plank's inertial forces, as a real F/T
-  sensor does.
+The implementations, by name (`PLANTS`; `make_plant` builds one):
+- "kinematic": `jaxwbc.sim.kinematic_plant.KinematicPlant`, perfect velocity tracking
+  (the paper's assumption);
+- "mjx": `jaxwbc.sim.mjx_plant.MjxPlant`, the shipped MJCF in MuJoCo MJX.
 """
 
 from __future__ import annotations
 
-import dataclasses
-from typing import NamedTuple
+from typing import Any, NamedTuple, Protocol, runtime_checkable
 
 import jax
 import jax.numpy as jnp
 
-from jaxwbc.control import kinematics
-from jaxwbc.control.pytree import static_field
+from jaxwbc.control.controller import Command
 from jaxwbc.control.robot import Robot
+from jaxwbc.errors import ConfigError
 
-GRAVITY = 9.81
+PLANTS = ("kinematic", "mjx")
+DEFAULT_PLANT = "kinematic"
+"""The plant every command and function uses unless told otherwise: the fast one that
+`sweep`, `tune` and the tests were measured on."""
+
+PlantState = Any
+"""A plant's own state: any pytree (`KinematicState`, `MjxState`)."""
 
 
 class Sense(NamedTuple):
     """What the plant reports about its configuration (world frame)."""
 
     base_pose: jax.Array  # (3,) x, y, theta
-    q_arm: jax.Array  # (6,) rad
+    q_arm: jax.Array  # (N_JOINTS,) rad
     p_tool: jax.Array  # (3,) m: grasp point
     p_end: jax.Array  # (3,) m: plank far end (the operator's hand)
     v_end: jax.Array  # (3,) m/s
-    qdot: jax.Array  # (8,) rad/s: measured wheel and joint speeds
+    qdot: jax.Array  # (N_QDOT,) rad/s: measured wheel and joint speeds
 
 
-def _far_end(robot: Robot, base_pose, q_arm):
-    kin = kinematics.whole_body(robot, base_pose, q_arm)
-    offset = kin.R_world_tool @ (robot.plank_length * robot.plank_axis_tool)
-    return kin, offset
+@runtime_checkable
+class Plant(Protocol):
+    """The contract of the module docstring."""
+
+    robot: Robot
+
+    def init(self, base_pose: jax.Array, q_arm: jax.Array) -> PlantState:
+        """The state at rest in the given configuration."""
+        ...
+
+    def observe(self, state: PlantState) -> Sense:
+        """Poses and the far end's motion in `state`."""
+        ...
+
+    def wrench(self, state: PlantState, sense: Sense, hand_force: jax.Array) -> jax.Array:
+        """(N_TWIST,) the calibrated F/T reading the controller gets."""
+        ...
+
+    def step(
+        self, state: PlantState, command: Command, hand_force: jax.Array, dt: float
+    ) -> PlantState:
+        """Apply `command` for `dt` (a static float) with `hand_force` held."""
+        ...
 
 
 def transported_wrench(p_tool: jax.Array, p_end: jax.Array, force: jax.Array) -> jax.Array:
-    """(6,) the force `force` at `p_end` as a wrench about `p_tool` (force, torque)."""
+    """(N_TWIST,) the force `force` at `p_end` as a wrench about `p_tool` (force, torque)."""
     return jnp.concatenate([force, jnp.cross(p_end - p_tool, force)])
 
 
-class KinematicState(NamedTuple):
-    base_pose: jax.Array  # (3,)
-    q_arm: jax.Array  # (6,)
-    qdot: jax.Array  # (8,) last applied command
+def make_plant(plant: str | Plant = DEFAULT_PLANT, robot: Robot | None = None) -> Plant:
+    """A plant from its name (`PLANTS`), or a `Plant` object (returned as is)."""
+    if not isinstance(plant, str):
+        if not isinstance(plant, Plant):
+            raise ConfigError("plant", type(plant).__name__, f"a Plant or one of {PLANTS}")
+        return plant
+    robot = robot if robot is not None else Robot.mir100_ur10e()
+    if plant == "kinematic":
+        from jaxwbc.sim.kinematic_plant import KinematicPlant
 
+        return KinematicPlant(robot)
+    if plant == "mjx":
+        from jaxwbc.sim.mjx_plant import MjxPlant
 
-@jax.tree_util.register_dataclass
-@dataclasses.dataclass(frozen=True)
-class KinematicPlant:
-    """Perfect velocity tracking (see the module docstring)."""
-
-    robot: Robot
-
-    def init(self, base_pose, q_arm) -> KinematicState:
-        return KinematicState(base_pose, q_arm, jnp.zeros((8,), base_pose.dtype))
-
-    def observe(self, state: KinematicState) -> Sense:
-        kin, offset = _far_end(self.robot, state.base_pose, state.q_arm)
-        J_end = kinematics.offset_point_jacobian(kin.jacobian, offset)
-        return Sense(
-            base_pose=state.base_pose,
-            q_arm=state.q_arm,
-            p_tool=kin.p_world_tool,
-            p_end=kin.p_world_tool + offset,
-            v_end=J_end @ state.qdot,
-            qdot=state.qdot,
-        )
-
-    def wrench(self, state, sense: Sense, hand_force) -> jax.Array:
-        del state
-        return transported_wrench(sense.p_tool, sense.p_end, hand_force)
-
-    def step(self, state: KinematicState, command, hand_force, dt) -> KinematicState:
-        del hand_force
-        qdot = jnp.concatenate([command.wheel_speeds, command.joint_speeds])
-        return KinematicState(
-            base_pose=kinematics.integrate_base(
-                self.robot, state.base_pose, command.wheel_speeds, dt
-            ),
-            q_arm=state.q_arm + dt * command.joint_speeds,
-            qdot=qdot,
-        )
-
-
-TRACKING_GAIN = 50.0  # 1/s: position feedback of the servos' velocity set-point
-
-
-class MjxState(NamedTuple):
-    data: object  # mjx.Data
-    reference: jax.Array  # (9,) integrated command: base (x, y, theta), arm joints
-
-
-@jax.tree_util.register_dataclass
-@dataclasses.dataclass(frozen=True)
-class MjxPlant:
-    """The shipped MJCF in MJX (see the module docstring). Build with `MjxPlant.create`.
-
-    Attributes:
-        model: the `mjx.Model`.
-        robot: the controller's geometry (the model is generated from it).
-        plank_mass: () kg, the calibration's plank mass (the model's).
-        plank_com_tool: (3,) m, the plank's centre of mass in the tool frame.
-        plank_body, tool_site, end_site, force_adr, torque_adr: static model indices.
-        timestep: static physics step, s.
-    """
-
-    model: object
-    robot: Robot
-    plank_mass: jax.Array
-    plank_com_tool: jax.Array
-    plank_body: int = static_field(0)
-    tool_site: int = static_field(0)
-    end_site: int = static_field(0)
-    force_adr: int = static_field(0)
-    torque_adr: int = static_field(0)
-    timestep: float = static_field(0.002)
-
-    @classmethod
-    def create(cls, robot: Robot | None = None, mj_model=None) -> MjxPlant:
-        """The plant of `mj_model` (default: the shipped model) in MJX."""
-        import mujoco
-        from mujoco import mjx
-
-        from jaxwbc.sim import model as model_lib
-
-        mj_model = mj_model if mj_model is not None else model_lib.load_model()
-        robot = robot if robot is not None else Robot.mir100_ur10e()
-        name = lambda kind, n: mujoco.mj_name2id(mj_model, kind, n)  # noqa: E731
-        plank = name(mujoco.mjtObj.mjOBJ_BODY, "plank")
-        force = name(mujoco.mjtObj.mjOBJ_SENSOR, "ft_force")
-        torque = name(mujoco.mjtObj.mjOBJ_SENSOR, "ft_torque")
-        dtype = robot.plank_length.dtype
-        return cls(
-            model=mjx.put_model(mj_model),
-            robot=robot,
-            plank_mass=jnp.asarray(mj_model.body_mass[plank], dtype),
-            plank_com_tool=jnp.asarray(mj_model.body_ipos[plank], dtype),
-            plank_body=int(plank),
-            tool_site=int(name(mujoco.mjtObj.mjOBJ_SITE, "tool")),
-            end_site=int(name(mujoco.mjtObj.mjOBJ_SITE, "plank_end")),
-            force_adr=int(mj_model.sensor_adr[force]),
-            torque_adr=int(mj_model.sensor_adr[torque]),
-            timestep=float(mj_model.opt.timestep),
-        )
-
-    def init(self, base_pose, q_arm) -> MjxState:
-        from mujoco import mjx
-        from mujoco.mjx._src import forward as mjx_forward
-        from mujoco.mjx._src import sensor as mjx_sensor
-
-        data = mjx.make_data(self.model)
-        qpos = data.qpos.at[:3].set(base_pose.astype(data.qpos.dtype))
-        qpos = qpos.at[3:9].set(q_arm.astype(data.qpos.dtype))
-        with jax.numpy_rank_promotion("allow"):  # MJX relies on implicit broadcasting
-            data = mjx_forward.forward(self.model, data.replace(qpos=qpos))
-            data = mjx_sensor.sensor_acc(self.model, data)
-        return MjxState(data=data, reference=qpos[:9])
-
-    def observe(self, state: MjxState) -> Sense:
-        data = state.data
-        base_pose = data.qpos[:3]
-        q_arm = data.qpos[3:9]
-        kin, offset = _far_end(self.robot, base_pose, q_arm)
-        base_velocity = data.qvel[:3]
-        # base twist (vx, vy, w) moved to the tool point, plus the arm's own twist
-        lever = kin.p_world_tool[:2] - base_pose[:2]
-        v_tool = kin.jacobian[:3, 2:] @ data.qvel[3:9] + jnp.stack(
-            [
-                base_velocity[0] - base_velocity[2] * lever[1],
-                base_velocity[1] + base_velocity[2] * lever[0],
-                jnp.zeros_like(base_velocity[0]),
-            ]
-        )
-        omega = kin.jacobian[3:, 2:] @ data.qvel[3:9] + jnp.stack(
-            [jnp.zeros_like(base_velocity[2]), jnp.zeros_like(base_velocity[2]), base_velocity[2]]
-        )
-        # wheel speeds of the measured (v, w): v along the heading (lateral slip ignored)
-        c, s = jnp.cos(base_pose[2]), jnp.sin(base_pose[2])
-        v = c * base_velocity[0] + s * base_velocity[1]
-        r, L = self.robot.wheel_radius, self.robot.wheel_separation
-        wheels = jnp.stack([(v - base_velocity[2] * L / 2) / r, (v + base_velocity[2] * L / 2) / r])
-        return Sense(
-            base_pose=base_pose,
-            q_arm=q_arm,
-            p_tool=kin.p_world_tool,
-            p_end=kin.p_world_tool + offset,
-            v_end=v_tool + jnp.cross(omega, offset),
-            qdot=jnp.concatenate([wheels, data.qvel[3:9]]),
-        )
-
-    def wrench(self, state: MjxState, sense: Sense, hand_force) -> jax.Array:
-        """Calibrated F/T reading: world frame, about the tool point, weight removed.
-
-        MuJoCo's force/torque sensor gives the wrench that the parent (flange) exerts on
-        the child (plank), in the sensor site's frame: at rest with the plank's weight
-        W = (0, 0, -m g) and the hand force F_h, it reads R_world_tool^T (-W - F_h) and
-        torque R_world_tool^T (-(c x W) - r x F_h) about the tool, c the centre of mass
-        and r the far end relative to the tool (checked in tests/test_sim.py). The
-        reading is negated (the wrench the load puts on the sensor, as the controller
-        expects) and the calibration subtracts W and c x W.
-        """
-        del hand_force
-        data = state.data
-        R = data.site_xmat[self.tool_site].reshape(3, 3)
-        p_tool = data.site_xpos[self.tool_site]
-        f = -(R @ data.sensordata[self.force_adr : self.force_adr + 3])
-        tau = -(R @ data.sensordata[self.torque_adr : self.torque_adr + 3])
-        weight = jnp.stack(
-            [jnp.zeros_like(self.plank_mass), jnp.zeros_like(self.plank_mass),
-             -GRAVITY * self.plank_mass]
-        )  # fmt: skip
-        com = data.xipos[self.plank_body] - p_tool
-        wrench = jnp.concatenate([f - weight, tau - jnp.cross(com, weight)])
-        return wrench.astype(sense.p_tool.dtype)
-
-    def step(self, state: MjxState, command, hand_force, dt) -> MjxState:
-        """Track the command for dt (a static Python float) in dt / timestep substeps.
-
-        The low-level loops are velocity servos with position feedback on the integrated
-        command (as an industrial speed interface tracks a velocity): the set-point is
-        qd_cmd + TRACKING_GAIN (q_ref - q), q_ref integrated from the command (the base's
-        by the exact unicycle), so a steady load does not make the joints drift.
-        """
-        substeps = max(1, round(dt / self.timestep))
-        h = dt / substeps
-        dtype = state.data.qpos.dtype
-        arm = command.joint_speeds.astype(dtype)
-        v, w = kinematics.unicycle_velocity(self.robot, command.wheel_speeds)
-        force = hand_force.astype(dtype)
-        wheels = command.wheel_speeds.astype(dtype)
-
-        def one(state, _):
-            data, reference = state
-            reference = jnp.concatenate(
-                [
-                    kinematics.integrate_base(self.robot, reference[:3], wheels, h),
-                    reference[3:] + h * arm,
-                ]
-            )
-            theta = data.qpos[2]
-            feedforward = jnp.concatenate(
-                [jnp.stack([v * jnp.cos(theta), v * jnp.sin(theta), w]).astype(dtype), arm]
-            )
-            ctrl = feedforward + TRACKING_GAIN * (reference - data.qpos[:9])
-            return MjxState(self._physics_step(data, ctrl, force), reference), None
-
-        state, _ = jax.lax.scan(one, state, None, length=substeps)
-        return state
-
-    def _physics_step(self, data, ctrl, force):
-        """forward, sensor_acc (MJX skips it without constraint rows), implicitfast."""
-        from mujoco.mjx._src import forward as mjx_forward
-        from mujoco.mjx._src import sensor as mjx_sensor
-
-        # the hand force at the far end, as a wrench about the plank's centre of mass
-        # (positions from the last forward: the state the force was computed for)
-        lever = data.site_xpos[self.end_site] - data.xipos[self.plank_body]
-        xfrc = data.xfrc_applied.at[self.plank_body].set(
-            jnp.concatenate([force, jnp.cross(lever, force)])
-        )
-        data = data.replace(ctrl=ctrl, xfrc_applied=xfrc)
-        with jax.numpy_rank_promotion("allow"):  # MJX relies on implicit broadcasting
-            data = mjx_forward.forward(self.model, data)
-            data = mjx_sensor.sensor_acc(self.model, data)
-            return mjx_forward.implicit(self.model, data)
+        return MjxPlant.create(robot)
+    raise ConfigError("plant", plant, f"one of {PLANTS}")

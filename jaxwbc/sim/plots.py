@@ -49,8 +49,8 @@ def write_all(out: Path, arrays: dict, params, scenario) -> list[Path]:
 
     # norm of the parameter variation with the tank energy
     fig, (ax_p, ax_e) = plt.subplots(2, 1, figsize=(9, 5), sharex=True)
-    mass_f = np.asarray(params.mass_default)
-    damping_f = np.asarray(params.damping_default)
+    mass_f = np.asarray(params.admittance.mass_default)
+    damping_f = np.asarray(params.admittance.damping_default)
     for label in labels:
         t = arrays[f"{label}/time"]
         variation = np.sqrt(
@@ -59,7 +59,7 @@ def write_all(out: Path, arrays: dict, params, scenario) -> list[Path]:
         )
         ax_p.plot(t, variation, color=COLOURS[label], label=label, lw=1)
         ax_e.plot(t, arrays[f"{label}/tank_energy"], color=COLOURS[label], lw=1)
-    ax_e.axhline(float(params.tank_energy_min), color="k", ls="--", lw=1, label="eps")
+    ax_e.axhline(float(params.tank.energy_min), color="k", ls="--", lw=1, label="eps")
     ax_p.set(ylabel="||(M, D) - (M_f, D_f)||", title="admittance variation and tank")
     ax_e.set(xlabel="time [s]", ylabel="tank energy [J]")
     ax_p.legend()
@@ -74,7 +74,7 @@ def write_all(out: Path, arrays: dict, params, scenario) -> list[Path]:
         distance = arrays[f"{label}/distance"][:, mask]
         if distance.size:
             ax.plot(t, distance.min(axis=1), color=COLOURS[label], label=label, lw=1)
-    ax.axhline(float(params.safety_distance), color="r", ls="--", lw=1, label="D_min")
+    ax.axhline(float(params.barriers.safety_distance), color="r", ls="--", lw=1, label="D_min")
     ax.set(xlabel="time [s]", ylabel="d [m]", title="plank-obstacle distance")
     ax.legend()
     save(fig, "safety.png")
@@ -108,7 +108,7 @@ def write_all(out: Path, arrays: dict, params, scenario) -> list[Path]:
     if len(obstacles):
         ax.scatter(obstacles[:, 0], obstacles[:, 1], color="r", marker="x", label="obstacle")
         for o in obstacles:
-            ax.add_patch(plt.Circle(o[:2], float(params.safety_distance), color="r",
+            ax.add_patch(plt.Circle(o[:2], float(params.barriers.safety_distance), color="r",
                                     fill=False, ls=":"))  # fmt: skip
     ax.set(xlabel="x [m]", ylabel="y [m]", title="top view (plank every ~1/14 of the run)")
     ax.set_aspect("equal")

@@ -38,14 +38,15 @@ import dataclasses
 import functools
 import importlib.resources
 import math
-import tomllib
 from pathlib import Path
 
 import jax
 import jax.numpy as jnp
 import numpy as np
 
+from jaxwbc import files, tables
 from jaxwbc.control.pytree import as_dtype, static_field
+from jaxwbc.control.robot import N_JOINTS
 from jaxwbc.errors import ConfigError
 from jaxwbc.sim import operator as operator_lib
 
@@ -119,129 +120,71 @@ def _steps(duration, dt, log_every, field) -> int:
     return blocks * log_every
 
 
-def _number(table, key, default, where, *, low=None, high=None, integer=False):
-    value = table.get(key, default)
-    name = f"{where}{key}"
-    if isinstance(value, bool) or not isinstance(value, int | float):
-        raise ConfigError(name, value, "must be a number")
-    if integer and int(value) != value:
-        raise ConfigError(name, value, "must be an integer")
-    if not math.isfinite(value):
-        raise ConfigError(name, value, "must be finite")
-    if low is not None and not value > low:
-        raise ConfigError(name, value, f"must be > {low}")
-    if high is not None and not value <= high:
-        raise ConfigError(name, value, f"must be <= {high}")
-    return int(value) if integer else float(value)
-
-
-def _array(table, key, default, where, shape, *, positive=False):
-    value = table.get(key, default)
-    name = f"{where}{key}"
-    try:
-        array = np.asarray(value, dtype=np.float64)
-    except (TypeError, ValueError):
-        raise ConfigError(name, value, f"must be numbers of shape {shape}") from None
-    if shape == (3,) and array.shape == ():
-        array = np.full(3, float(array))
-    if array.shape != shape:
-        raise ConfigError(name, value, f"must have shape {shape}")
-    if not np.all(np.isfinite(array)):
-        raise ConfigError(name, value, "must be finite")
-    if positive and not np.all(array > 0):
-        raise ConfigError(name, value, "must be > 0")
-    return array
-
-
-def _check_keys(table, allowed, where):
-    if not isinstance(table, dict):
-        raise ConfigError(where.rstrip("."), table, "must be a table")
-    for key in table:
-        if key not in allowed:
-            raise ConfigError(
-                f"{where}{key}", table[key], f"unknown key; allowed: {sorted(allowed)}"
-            )
-
-
-def _range(table, key, default, where, low):
-    bounds = _array(table, key, default, where, (2,))
-    if not (low <= bounds[0] <= bounds[1]):
-        raise ConfigError(
-            f"{where}{key}", bounds.tolist(), f"must be [low, high], {low} <= low <= high"
-        )
-    return bounds
-
-
-def from_dict(data: dict, dtype=None) -> Scenario:
+def from_dict(data: dict, dtype=None, source: str = "scenario") -> Scenario:
     """Build and validate a scenario from a parsed TOML table."""
     from jaxwbc.control.robot import Robot
 
-    _check_keys(data, _TOP_KEYS, "")
-    name = data.get("name", "scenario")
-    if not isinstance(name, str):
-        raise ConfigError("name", name, "must be a string")
-    dt = _number(data, "dt", 0.002, "", low=0.0, high=0.1)
+    tables.require_kind(data, "operator", source)
+    top = tables.Table(data, allowed=_TOP_KEYS)
+    name = top.string("name", "scenario")
+    dt = top.number("dt", 0.002, gt=0.0, le=0.1)
     substeps = dt / PHYSICS_TIMESTEP
     if abs(substeps - round(substeps)) > 1e-9:
         raise ConfigError("dt", dt, f"must be a whole multiple of {PHYSICS_TIMESTEP} s")
-    log_every = _number(data, "log_every", 10, "", low=0, integer=True)
-    duration = _number(data, "duration", 10.0, "", low=0.0, high=600.0)
+    log_every = top.integer("log_every", 10, ge=1)
+    duration = top.number("duration", 10.0, gt=0.0, le=600.0)
     n_steps = _steps(duration, dt, log_every, "duration")
 
-    start = data.get("start", {})
-    _check_keys(start, _START_KEYS, "start.")
-    base_pose = _array(start, "base_pose", [0.0, 0.0, 0.0], "start.", (3,))
+    start = top.table("start", _START_KEYS)
+    base_pose = start.array("base_pose", [0.0, 0.0, 0.0], (3,))
     q_home = np.asarray(Robot.mir100_ur10e(np.float64).q_home, np.float64)
-    q_arm = _array(start, "q_arm", q_home, "start.", (6,))
+    q_arm = start.array("q_arm", q_home, (N_JOINTS,))
 
-    op = data.get("operator")
-    if op is None:
+    if "operator" not in top:
         raise ConfigError("operator", None, "a [operator] table with waypoints is required")
-    _check_keys(op, _OPERATOR_KEYS, "operator.")
+    op = top.table("operator", _OPERATOR_KEYS)
     if "waypoints" not in op:
         raise ConfigError("operator.waypoints", None, "required: a list of [x, y] or [x, y, dz]")
-    raw = op["waypoints"]
+    raw = op.get("waypoints")
     if not isinstance(raw, list) or not raw:
         raise ConfigError("operator.waypoints", raw, "must be a non-empty list of points")
     points = []
     for i, point in enumerate(raw):
         if not isinstance(point, list) or len(point) not in (2, 3):
             raise ConfigError(f"operator.waypoints[{i}]", point, "must be [x, y] or [x, y, dz]")
-        points.append(_array({"p": [*point, 0.0][:3]}, "p", None, f"operator.waypoints[{i}]", (3,)))
+        points.append(
+            tables.Table({"": [*point, 0.0][:3]}, f"operator.waypoints[{i}]").array("", None, (3,))
+        )
     waypoints = np.stack(points)
     n = len(points)
     pauses = op.get("pauses", 0.0)
     if isinstance(pauses, int | float) and not isinstance(pauses, bool):
         pauses = [pauses] * n
-    pauses = _array({"pauses": pauses}, "pauses", None, "operator.", (n,))
+    pauses = tables.Table({"pauses": pauses}, "operator.").array("pauses", None, (n,))
     if np.any(pauses < 0):
         raise ConfigError("operator.pauses", pauses.tolist(), "must be >= 0")
-    speed = _number(op, "speed", 0.8, "operator.", low=0.0, high=3.0)
-    start_delay = _number(op, "start_delay", 1.0, "operator.", low=-1e-12)
-    stiffness = _array(op, "stiffness", operator_lib.DEFAULT_STIFFNESS, "operator.", (3,),
-                       positive=True)  # fmt: skip
-    damping = _array(op, "damping", operator_lib.DEFAULT_DAMPING, "operator.", (3,),
-                     positive=True)  # fmt: skip
-    goal_tolerance = _number(op, "goal_tolerance", 0.1, "operator.", low=0.0)
+    speed = op.number("speed", 0.8, gt=0.0, le=3.0)
+    start_delay = op.number("start_delay", 1.0, ge=0.0)
+    stiffness = op.array("stiffness", operator_lib.DEFAULT_STIFFNESS, (3,), positive=True)
+    damping = op.array("damping", operator_lib.DEFAULT_DAMPING, (3,), positive=True)
+    goal_tolerance = op.number("goal_tolerance", 0.1, gt=0.0)
 
-    rand = data.get("randomise", {})
-    _check_keys(rand, _RANDOMISE_KEYS, "randomise.")
-    stiffness_scale = _range(rand, "stiffness_scale", [1.0, 1.0], "randomise.", 1e-3)
-    damping_scale = _range(rand, "damping_scale", [1.0, 1.0], "randomise.", 1e-3)
-    speed_scale = _range(rand, "speed_scale", [1.0, 1.0], "randomise.", 1e-3)
-    jitter = _number(rand, "waypoint_jitter", 0.0, "randomise.", low=-1e-12)
+    rand = top.table("randomise", _RANDOMISE_KEYS)
+    stiffness_scale = rand.interval("stiffness_scale", [1.0, 1.0], 1e-3)
+    damping_scale = rand.interval("damping_scale", [1.0, 1.0], 1e-3)
+    speed_scale = rand.interval("speed_scale", [1.0, 1.0], 1e-3)
+    jitter = rand.number("waypoint_jitter", 0.0, ge=0.0)
 
-    obstacles_raw = data.get("obstacles", [])
+    obstacles_raw = top.get("obstacles", [])
     if not isinstance(obstacles_raw, list) or len(obstacles_raw) > MAX_OBSTACLES:
         raise ConfigError("obstacles", obstacles_raw, f"at most {MAX_OBSTACLES} [[obstacles]]")
     obstacles = np.zeros((MAX_OBSTACLES, 3))
     mask = np.zeros(MAX_OBSTACLES, bool)
     for i, table in enumerate(obstacles_raw):
-        where = f"obstacles[{i}]."
-        _check_keys(table, _OBSTACLE_KEYS, where)
-        if "position" not in table:
-            raise ConfigError(f"{where}position", None, "required: [x, y, z]")
-        obstacles[i] = _array(table, "position", None, where, (3,))
+        obstacle = tables.Table(table, f"obstacles[{i}].", _OBSTACLE_KEYS)
+        if "position" not in obstacle:
+            raise ConfigError(f"obstacles[{i}].position", None, "required: [x, y, z]")
+        obstacles[i] = obstacle.array("position", None, (3,))
         mask[i] = True
 
     dtype = dtype or jnp.result_type(float)
@@ -273,13 +216,9 @@ def from_dict(data: dict, dtype=None) -> Scenario:
     )
 
 
-def loads(text: str, dtype=None) -> Scenario:
+def loads(text: str, dtype=None, source: str = "scenario") -> Scenario:
     """Parse TOML text into a validated scenario."""
-    try:
-        data = tomllib.loads(text)
-    except tomllib.TOMLDecodeError as error:
-        raise ConfigError("scenario", str(error), "must be valid TOML") from None
-    return from_dict(data, dtype)
+    return from_dict(files.parse_toml(text, source), dtype, source)
 
 
 def load(path_or_name: str | Path, dtype=None) -> Scenario:
@@ -287,9 +226,9 @@ def load(path_or_name: str | Path, dtype=None) -> Scenario:
     if str(path_or_name) in BUILTIN:
         return builtin(str(path_or_name), dtype)
     path = Path(path_or_name)
-    if not path.is_file():
-        raise ConfigError("scenario", str(path_or_name), f"not a file nor one of {BUILTIN}")
-    return loads(path.read_text(), dtype)
+    if not path.exists():
+        raise ConfigError("scenario", str(path_or_name), f"no such file, nor one of {BUILTIN}")
+    return loads(files.read_text(path, "scenario file"), dtype, str(path))
 
 
 def builtin_text(name: str) -> str:

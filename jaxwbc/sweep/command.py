@@ -1,12 +1,12 @@
-"""`jaxwbc sweep`: a vectorised parameter sweep (imports only argparse at import time)."""
+"""`jaxwbc sweep` and `jaxwbc tune` (jax is imported when they run)."""
 
 from __future__ import annotations
 
 import argparse
 
 
-def add_parser(commands) -> None:
-    parser = commands.add_parser(
+def add_parser(add_command) -> None:
+    parser = add_command(
         "sweep",
         help="run thousands of Params settings over a scenario, in vmapped chunks",
         description="Run a sweep spec (TOML; default: the corridor over alpha_a, alpha_d, "
@@ -14,15 +14,17 @@ def add_parser(commands) -> None:
         "row per setting), summary.json (best per metric, Pareto front of effort vs "
         "safety margin) and plots/ to --out. --resume finishes an interrupted sweep.",
     )
-    parser.add_argument("spec", nargs="?", default=None, metavar="SPEC.toml")
-    parser.add_argument("--out", default="sweep-out", metavar="DIR")
-    parser.add_argument("--resume", action="store_true")
-    parser.add_argument("--no-progress", action="store_true")
+    parser.add_argument("spec", nargs="?", default=None, metavar="SPEC.toml",
+                        help="sweep spec (none: the built-in default sweep)")  # fmt: skip
+    parser.add_argument("--out", default="sweep-out", metavar="DIR", help="output directory")
+    parser.add_argument("--resume", action="store_true",
+                        help="finish the sweep already started in --out")  # fmt: skip
+    parser.add_argument("--no-progress", action="store_true", help="no progress bar")
     parser.set_defaults(handler=run)
 
 
-def add_tune_parser(commands) -> None:
-    parser = commands.add_parser(
+def add_tune_parser(add_command) -> None:
+    parser = add_command(
         "tune",
         help="tune the adaptation gains by gradient through the closed loop (optax)",
         description="Minimise operator effort + tracking error (with smooth penalties for "
@@ -31,11 +33,14 @@ def add_tune_parser(commands) -> None:
         "step (--resume continues); writes tuned_params.json, report.json (held-out "
         "comparison) and loss.png to --out. See jaxwbc/sweep/tune.py for the spec.",
     )
-    parser.add_argument("spec", nargs="?", default=None, metavar="SPEC.toml")
-    parser.add_argument("--out", default="tune-out", metavar="DIR")
-    parser.add_argument("--resume", action="store_true")
-    parser.add_argument("--sweep", metavar="DIR", help="a finished sweep to compare with")
-    parser.add_argument("--no-progress", action="store_true")
+    parser.add_argument("spec", nargs="?", default=None, metavar="SPEC.toml",
+                        help="tuning spec (none: the built-in default tuning)")  # fmt: skip
+    parser.add_argument("--out", default="tune-out", metavar="DIR", help="output directory")
+    parser.add_argument("--resume", action="store_true",
+                        help="continue the tuning checkpointed in --out")  # fmt: skip
+    parser.add_argument("--sweep", metavar="DIR", default=None,
+                        help="a finished sweep on the same scenario to compare with")  # fmt: skip
+    parser.add_argument("--no-progress", action="store_true", help="no progress bar")
     parser.set_defaults(handler=run_tune)
 
 
@@ -63,14 +68,13 @@ def run(args: argparse.Namespace) -> int:
     import jax
 
     jax.config.update("jax_enable_x64", True)
-    import json
-
+    from jaxwbc import files
     from jaxwbc.sweep import run as run_lib
     from jaxwbc.sweep import spec as spec_lib
 
     spec = spec_lib.load(args.spec)
     table = run_lib.run(spec, args.out, resume=args.resume, progress=not args.no_progress)
-    summary = json.loads((table.parent / "summary.json").read_text())
+    summary = files.read_json(table.parent / "summary.json")
     print(
         f"wrote {table} ({spec.settings} settings); {summary['passive_and_safe']} passive and safe"
     )

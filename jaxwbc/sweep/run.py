@@ -19,14 +19,15 @@ from __future__ import annotations
 
 import csv
 import functools
+import io
 import json
 import math
-import os
 import time
 from pathlib import Path
 
 import numpy as np
 
+from jaxwbc import files
 from jaxwbc.errors import ConfigError
 from jaxwbc.sweep.spec import Spec
 
@@ -64,21 +65,23 @@ def _cached_evaluator(scenario_name, plant_name, duration, randomisations, devic
     import jax
     import jax.numpy as jnp
 
-    from jaxwbc.sim import rollout as rollout_lib
     from jaxwbc.sim import scenario as scenario_lib
+    from jaxwbc.sim.batch import batched
+    from jaxwbc.sim.loop import rollout
+    from jaxwbc.sim.plant import make_plant
 
     scenario = scenario_lib.load(scenario_name)
     if duration is not None:
         scenario = scenario.replace(duration=duration)
-    plant = rollout_lib.make_plant(plant_name)
+    plant = make_plant(plant_name)
 
     def one(params, keys):
         if randomisations == 1:
-            return rollout_lib.rollout(scenario, params, plant)[0]
-        metrics = jax.vmap(lambda key: rollout_lib.rollout(scenario, params, plant, key)[0])(keys)
+            return rollout(scenario, params, plant)[0]
+        metrics = jax.vmap(lambda key: rollout(scenario, params, plant, key)[0])(keys)
         return jax.tree.map(lambda x: jnp.mean(x, axis=0), metrics)
 
-    return rollout_lib.batched(one, list(devices)), scenario
+    return batched(one, list(devices)), scenario
 
 
 def _keys(spec: Spec, indices: np.ndarray):
@@ -112,7 +115,7 @@ def run(spec: Spec, out: str | Path, *, resume: bool = False, progress: bool = T
                 "the spec differs from the one this directory was started with",
             )
     chunks_dir.mkdir(parents=True, exist_ok=True)
-    _atomic_write(spec_file, spec.to_json().encode())
+    files.atomic_write(spec_file, spec.to_json())
 
     devices = jax.devices()
     chunk = math.ceil(min(spec.chunk, spec.settings) / len(devices)) * len(devices)
@@ -138,21 +141,9 @@ def _chunk_path(folder: Path, index: int) -> Path:
     return folder / f"chunk_{index:05d}.npz"
 
 
-def _atomic_write(path: Path, data: bytes) -> None:
-    partial = path.with_name(path.name + ".partial")
-    with open(partial, "wb") as f:
-        f.write(data)
-        f.flush()
-        os.fsync(f.fileno())
-    os.replace(partial, path)
-
-
 def _write_chunk(path: Path, indices: np.ndarray, columns: dict) -> None:
-    partial = path.with_name(path.name + ".partial.npz")
-    np.savez(partial, setting=indices, **columns)
-    with open(partial, "rb") as f:
-        os.fsync(f.fileno())
-    os.replace(partial, path)
+    """One chunk file: the settings' indices and their metric columns."""
+    files.atomic_savez(path, setting=indices, **columns)
 
 
 def _progress(total: int, done_chunks: int, chunk: int, enabled: bool):
@@ -180,20 +171,20 @@ def _assemble(spec: Spec, out: Path, params, n_chunks: int) -> Path:
         raise RuntimeError(f"{out}: chunk files do not cover every setting exactly once")
     metric_names = [k for k in parts[0].files if k != "setting"]
     metrics = {k: np.concatenate([p[k] for p in parts]) for k in metric_names}
-    varied = {axis.field: np.asarray(getattr(params, axis.field)) for axis in spec.axes}
+    varied = {axis.field: np.asarray(params.get(axis.field)) for axis in spec.axes}
     table = out / "results.csv"
-    with open(table.with_suffix(".partial"), "w", newline="") as f:
-        writer = csv.writer(f)
-        writer.writerow(["setting", *varied, *metrics])
-        for i in range(spec.settings):
-            writer.writerow(
-                [i, *(repr(float(v[i])) for v in varied.values()),
-                 *(repr(float(m[i])) for m in metrics.values())]
-            )  # fmt: skip
-    os.replace(table.with_suffix(".partial"), table)
-    eps = np.asarray(params.tank_energy_min)
+    text = io.StringIO()
+    writer = csv.writer(text, lineterminator="\r\n")
+    writer.writerow(["setting", *varied, *metrics])
+    for i in range(spec.settings):
+        writer.writerow(
+            [i, *(repr(float(v[i])) for v in varied.values()),
+             *(repr(float(m[i])) for m in metrics.values())]
+        )  # fmt: skip
+    files.atomic_write(table, text.getvalue())
+    eps = np.asarray(params.tank.energy_min)
     summary = summarise(varied, metrics, eps)
-    _atomic_write(out / "summary.json", json.dumps(summary, indent=2).encode())
+    files.atomic_write(out / "summary.json", json.dumps(summary, indent=2))
     _plots(out / "plots", varied, metrics, grid=spec.design == "grid")
     return table
 

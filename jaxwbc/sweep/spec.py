@@ -28,15 +28,15 @@ from __future__ import annotations
 import dataclasses
 import itertools
 import json
-import tomllib
 from pathlib import Path
 
 import numpy as np
 
+from jaxwbc import files, tables
 from jaxwbc.errors import ConfigError
+from jaxwbc.sim.plant import DEFAULT_PLANT
 
 DESIGNS = ("grid", "halton", "latin")
-PLANTS = ("kinematic", "mjx")
 _TOP_KEYS = {
     "scenario", "plant", "design", "settings", "randomisations", "seed", "chunk",
     "duration", "vary", "fixed",
@@ -148,84 +148,62 @@ def latin_hypercube(n: int, d: int, seed: int) -> np.ndarray:
     return (strata + rng.random((n, d))) / n
 
 
-def _scalar_fields() -> set[str]:
-    from jaxwbc.control.controller import Params
-
-    params = Params.default()
-    return {
-        f.name
-        for f in dataclasses.fields(Params)
-        if not f.metadata.get("static") and np.ndim(getattr(params, f.name)) == 0
-    }
-
-
-def _int(table, key, default, low):
-    value = table.get(key, default)
-    if not isinstance(value, int) or isinstance(value, bool) or value < low:
-        raise ConfigError(key, value, f"an integer >= {low}")
-    return value
-
-
-def from_dict(data: dict) -> Spec:
+def from_dict(data: dict, source: str = "sweep spec") -> Spec:
     """Validate a parsed spec; every error names its key."""
-    unknown = set(data) - _TOP_KEYS
-    if unknown:
-        raise ConfigError(sorted(unknown)[0], data[sorted(unknown)[0]], "not a sweep spec key")
-    plant = data.get("plant", "kinematic")
-    if plant not in PLANTS:
-        raise ConfigError("plant", plant, f"one of {PLANTS}")
-    design = data.get("design", "halton")
-    if design not in DESIGNS:
-        raise ConfigError("design", design, f"one of {DESIGNS}")
-    vary = data.get("vary", {})
+    from jaxwbc.control.controller import Params
+    from jaxwbc.sim.plant import PLANTS
+
+    tables.require_kind(data, "vary", source)
+    top = tables.Table(data, allowed=_TOP_KEYS)
+    plant = top.choice("plant", DEFAULT_PLANT, PLANTS)
+    design = top.choice("design", "halton", DESIGNS)
+    vary = top.get("vary", {})
     if not isinstance(vary, dict) or not vary:
         raise ConfigError("vary", vary, "at least one [vary.FIELD] table")
-    scalar = _scalar_fields()
+    scalar = Params.scalar_names()
     axes = []
-    for field, table in vary.items():
+    for field, value in vary.items():
         where = f"vary.{field}"
-        if field not in scalar:
-            raise ConfigError(where, field, "a scalar Params field (e.g. alpha_a, beta, eta)")
-        if not isinstance(table, dict) or set(table) - _VARY_KEYS:
-            raise ConfigError(where, table, f"a table with keys among {sorted(_VARY_KEYS)}")
+        field = _scalar_field(field, scalar, where)
+        table = tables.Table(value, f"{where}.", _VARY_KEYS)
         if "values" in table:
-            values = tuple(float(v) for v in table["values"])
-            if not values:
-                raise ConfigError(f"{where}.values", [], "a non-empty list")
+            raw = table.get("values")
+            if not isinstance(raw, list) or not raw:
+                raise ConfigError(f"{where}.values", raw, "a non-empty list")
+            values = tuple(
+                tables.Table({"value": v}, f"{where}.values[{i}].").number("value", None)
+                for i, v in enumerate(raw)
+            )
             if design != "grid":
                 raise ConfigError(f"{where}.values", values, "explicit values need design = grid")
             axes.append(Axis(field, values=values))
             continue
         if "low" not in table or "high" not in table:
-            raise ConfigError(where, table, "low and high (or values)")
-        low, high = float(table["low"]), float(table["high"])
+            raise ConfigError(where, value, "low and high (or values)")
+        low = table.number("low", None)
+        high = table.number("high", None)
         if not low < high:
             raise ConfigError(f"{where}.high", high, f"must be > low = {low} (empty range)")
         scale = table.get("scale", "linear")
         if scale not in ("linear", "log") or (scale == "log" and low <= 0):
             raise ConfigError(f"{where}.scale", scale, "linear, or log with low > 0")
-        count = None
-        if design == "grid":
-            count = _int(table, "count", 4, 2)
+        count = table.integer("count", 4, ge=2) if design == "grid" else None
         axes.append(Axis(field, low, high, scale, count))
-    settings = _int(data, "settings", 1024, 1)
+    settings = top.integer("settings", 1024, ge=1)
     if design == "grid":
         settings = int(np.prod([len(axis.grid()) for axis in axes]))
-    duration = data.get("duration")
-    if duration is not None and not (isinstance(duration, int | float) and duration > 0):
-        raise ConfigError("duration", duration, "a number of seconds > 0")
-    fixed = data.get("fixed", {})
+    fixed = top.get("fixed", {})
     if not isinstance(fixed, dict):
         raise ConfigError("fixed", fixed, "a table of Params overrides")
     spec = Spec(
-        scenario=str(data.get("scenario", "corridor")),
+        scenario=top.string("scenario", "corridor"),
         plant=plant,
         design=design,
         settings=settings,
-        randomisations=_int(data, "randomisations", 1, 1),
-        seed=_int(data, "seed", 0, 0),
-        chunk=_int(data, "chunk", 256, 1),
-        duration=None if duration is None else float(duration),
+        randomisations=top.integer("randomisations", 1, ge=1),
+        seed=top.integer("seed", 0, ge=0),
+        chunk=top.integer("chunk", 256, ge=1),
+        duration=top.optional_number("duration", gt=0),
         axes=tuple(axes),
         fixed=dict(fixed),
     )
@@ -233,19 +211,28 @@ def from_dict(data: dict) -> Spec:
     return spec
 
 
-def loads(text: str) -> Spec:
+def _scalar_field(name: str, scalar: tuple[str, ...], where: str) -> str:
+    """The flat name of a scalar `Params` field given by its flat or dotted name."""
+    from jaxwbc.control.controller import Params
+
     try:
-        data = tomllib.loads(text)
-    except tomllib.TOMLDecodeError as error:
-        raise ConfigError("spec", str(error), "valid TOML") from error
-    return from_dict(data)
+        flat = Params.flat_name(*Params.resolve(name, name))
+    except ConfigError:
+        flat = None
+    if flat not in scalar:
+        raise ConfigError(where, name, "a scalar Params field (e.g. alpha_a, beta, eta)")
+    return flat
+
+
+def loads(text: str, source: str = "sweep spec") -> Spec:
+    return from_dict(files.parse_toml(text, source), source)
 
 
 def load(path: str | Path | None) -> Spec:
     """A spec file, or the built-in default sweep when `path` is None."""
     if path is None:
-        return loads(DEFAULT_SPEC)
-    return loads(Path(path).read_text())
+        return loads(DEFAULT_SPEC, "default sweep spec")
+    return loads(files.read_text(path, "sweep spec"), str(path))
 
 
 def batch_params(spec: Spec, dtype=None):
@@ -258,7 +245,6 @@ def batch_params(spec: Spec, dtype=None):
     base = Params.default(dtype, **spec.fixed)
     points = spec.design_points()
     batch = jax.tree.map(lambda x: jnp.broadcast_to(x, (spec.settings, *jnp.shape(x))), base)
-    batch = dataclasses.replace(
-        batch, **{name: jnp.asarray(values, batch.alpha_a.dtype) for name, values in points.items()}
-    )
+    dtype = base.admittance.alpha_a.dtype
+    batch = batch.replace(**{name: jnp.asarray(values, dtype) for name, values in points.items()})
     return batch.validate()

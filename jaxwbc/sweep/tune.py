@@ -46,13 +46,13 @@ from __future__ import annotations
 import dataclasses
 import functools
 import json
-import os
-import tomllib
 from pathlib import Path
 
 import numpy as np
 
+from jaxwbc import files, params_file, tables
 from jaxwbc.errors import ConfigError
+from jaxwbc.sim.plant import DEFAULT_PLANT
 
 _KEYS = {"scenario", "plant", "duration", "tune", "steps", "learning_rate", "optimizer",
          "randomisations", "held_out", "seed", "weights"}  # fmt: skip
@@ -67,7 +67,7 @@ TUNABLE = (
 @dataclasses.dataclass(frozen=True)
 class TuneSpec:
     scenario: str = "straight"
-    plant: str = "kinematic"
+    plant: str = DEFAULT_PLANT
     duration: float | None = 6.0
     tune: tuple[str, ...] = ("alpha_a", "alpha_d", "beta", "eta")
     steps: int = 30
@@ -82,59 +82,41 @@ class TuneSpec:
         return json.dumps(dataclasses.asdict(self), sort_keys=True)
 
 
-def from_dict(data: dict) -> TuneSpec:
-    unknown = set(data) - _KEYS
-    if unknown:
-        key = sorted(unknown)[0]
-        raise ConfigError(key, data[key], "not a tuning spec key")
-    tune = tuple(data.get("tune", TuneSpec.tune))
-    for name in tune:
+def from_dict(data: dict, source: str = "tuning spec") -> TuneSpec:
+    from jaxwbc.sim.plant import PLANTS
+
+    tables.require_kind(data, "tune", source)
+    top = tables.Table(data, allowed=_KEYS)
+    raw = top.get("tune", list(TuneSpec.tune))
+    if not isinstance(raw, list) or not raw or len(set(map(str, raw))) != len(raw):
+        raise ConfigError("tune", raw, "a non-empty list of distinct fields")
+    for name in raw:
         if name not in TUNABLE:
             raise ConfigError("tune", name, f"fields among {TUNABLE}")
-    if not tune or len(set(tune)) != len(tune):
-        raise ConfigError("tune", list(tune), "a non-empty list of distinct fields")
-    weights = dict(_WEIGHTS)
-    for key, value in data.get("weights", {}).items():
-        if key not in _WEIGHTS:
-            raise ConfigError(f"weights.{key}", value, f"one of {sorted(_WEIGHTS)}")
-        if not float(value) >= 0:
-            raise ConfigError(f"weights.{key}", value, "must be >= 0")
-        weights[key] = float(value)
+    weights_table = top.table("weights", _WEIGHTS)
+    weights = {key: weights_table.number(key, default, ge=0) for key, default in _WEIGHTS.items()}
     if weights["tank_margin"] <= 0:
         raise ConfigError("weights.tank_margin", weights["tank_margin"], "must be > 0 (J)")
-    plant = data.get("plant", "kinematic")
-    if plant not in ("kinematic", "mjx"):
-        raise ConfigError("plant", plant, "kinematic or mjx")
-    optimizer = data.get("optimizer", "adam")
-    if optimizer not in ("adam", "sgd"):
-        raise ConfigError("optimizer", optimizer, "adam or sgd")
-    ints = {}
-    for key, low in (("steps", 1), ("randomisations", 1), ("held_out", 1), ("seed", 0)):
-        value = data.get(key, getattr(TuneSpec, key))
-        if not isinstance(value, int) or isinstance(value, bool) or value < low:
-            raise ConfigError(key, value, f"an integer >= {low}")
-        ints[key] = value
-    learning_rate = float(data.get("learning_rate", TuneSpec.learning_rate))
-    if not learning_rate > 0:
-        raise ConfigError("learning_rate", learning_rate, "must be > 0")
-    duration = data.get("duration", TuneSpec.duration)
-    if duration is not None and not float(duration) > 0:
-        raise ConfigError("duration", duration, "a number of seconds > 0")
+    duration = top.get("duration", TuneSpec.duration)
     return TuneSpec(
-        scenario=str(data.get("scenario", TuneSpec.scenario)), plant=plant,
-        duration=None if duration is None else float(duration), tune=tune,
-        learning_rate=learning_rate, optimizer=optimizer,
-        weights=tuple(sorted(weights.items())), **ints,
-    )  # fmt: skip
+        scenario=top.string("scenario", TuneSpec.scenario),
+        plant=top.choice("plant", DEFAULT_PLANT, PLANTS),
+        duration=None if duration is None else top.number("duration", duration, gt=0),
+        tune=tuple(raw),
+        steps=top.integer("steps", TuneSpec.steps, ge=1),
+        learning_rate=top.number("learning_rate", TuneSpec.learning_rate, gt=0),
+        optimizer=top.choice("optimizer", TuneSpec.optimizer, ("adam", "sgd")),
+        randomisations=top.integer("randomisations", TuneSpec.randomisations, ge=1),
+        held_out=top.integer("held_out", TuneSpec.held_out, ge=1),
+        seed=top.integer("seed", TuneSpec.seed, ge=0),
+        weights=tuple(sorted(weights.items())),
+    )
 
 
 def load(path: str | Path | None) -> TuneSpec:
     if path is None:
         return TuneSpec()
-    try:
-        return from_dict(tomllib.loads(Path(path).read_text()))
-    except tomllib.TOMLDecodeError as error:
-        raise ConfigError(str(path), str(error), "valid TOML") from error
+    return from_dict(files.read_toml(path, "tuning spec"), str(path))
 
 
 # --- reparameterisation ------------------------------------------------------------------
@@ -148,11 +130,11 @@ def to_unconstrained(spec: TuneSpec, params) -> np.ndarray:
     """z such that `from_unconstrained(spec, z, params)` returns `params`' tuned gains."""
     z = []
     for name in spec.tune:
-        value = float(getattr(params, name))
+        value = float(params.get(name))
         if name == "beta":
             z.append(np.log(value / (1 - value)))
         elif name == "outer_radius" and "inner_radius" in spec.tune:
-            z.append(_softplus_inverse(value - float(params.inner_radius)))
+            z.append(_softplus_inverse(value - float(params.get("inner_radius"))))
         else:
             z.append(_softplus_inverse(max(value, 1e-6)))
     return np.asarray(z)
@@ -171,8 +153,8 @@ def from_unconstrained(spec: TuneSpec, z, params):
             values[name] = jax.nn.softplus(z[i])
     if "outer_radius" in values and "inner_radius" in values:
         values["outer_radius"] = values["inner_radius"] + values["outer_radius"]
-    dtype = params.alpha_a.dtype
-    return dataclasses.replace(params, **{k: jnp.asarray(v, dtype) for k, v in values.items()})
+    dtype = params.admittance.alpha_a.dtype
+    return params.replace(**{k: jnp.asarray(v, dtype) for k, v in values.items()})
 
 
 # --- loss ----------------------------------------------------------------------------
@@ -184,18 +166,19 @@ def make_loss(spec: TuneSpec):
     import jax.numpy as jnp
 
     from jaxwbc.control.controller import Params
-    from jaxwbc.sim import rollout as rollout_lib
+    from jaxwbc.sim import loop
     from jaxwbc.sim import scenario as scenario_lib
+    from jaxwbc.sim.plant import make_plant
 
     scenario = scenario_lib.load(spec.scenario)
     if spec.duration is not None:
         scenario = scenario.replace(duration=spec.duration)
-    plant = rollout_lib.make_plant(spec.plant)
+    plant = make_plant(spec.plant)
     base = Params.default()
     w = dict(spec.weights)
 
     def one(params, key):
-        metrics = rollout_lib.rollout(scenario, params, plant, key, checkpoint=True)[0]
+        metrics = loop.rollout(scenario, params, plant, key, checkpoint=True)[0]
         violation = (
             metrics.violation_safety
             + metrics.violation_inner_cylinder
@@ -203,7 +186,7 @@ def make_loss(spec: TuneSpec):
             + metrics.violation_joint_limits
         )
         depletion = jax.nn.softplus(
-            (params.tank_energy_min + w["tank_margin"] - metrics.tank_min) / w["tank_margin"]
+            (params.tank.energy_min + w["tank_margin"] - metrics.tank_min) / w["tank_margin"]
         )
         loss = (w["effort"] * metrics.effort_mean + w["tracking"] * metrics.tracking_error_rms
                 + w["tank"] * depletion + w["violation"] * violation
@@ -237,11 +220,9 @@ def _save_checkpoint(path: Path, spec: TuneSpec, z, opt_state, step, history) ->
     import jax
 
     leaves = jax.tree.leaves(opt_state)
-    partial = path.with_name(path.name + ".partial.npz")
-    np.savez(partial, spec=np.asarray(spec.to_json()), z=np.asarray(z), step=step,
-             history=np.asarray(history, np.float64),
-             **{f"opt_{i}": np.asarray(leaf) for i, leaf in enumerate(leaves)})  # fmt: skip
-    os.replace(partial, path)
+    optimiser = {f"opt_{i}": np.asarray(leaf) for i, leaf in enumerate(leaves)}
+    files.atomic_savez(path, spec=np.asarray(spec.to_json()), z=np.asarray(z), step=step,
+                       history=np.asarray(history, np.float64), **optimiser)  # fmt: skip
 
 
 @functools.cache
@@ -274,9 +255,8 @@ def tune(
     import jax.numpy as jnp
     from tqdm import tqdm
 
-    from jaxwbc.export import params_to_json
-
     out = Path(out)
+    best_sweep = None if sweep is None else best_sweep_setting(sweep)
     out.mkdir(parents=True, exist_ok=True)
     loss_fn, base, update, optimizer = _compiled(spec)
     z = jnp.asarray(to_unconstrained(spec, base))
@@ -307,26 +287,45 @@ def tune(
     bar.close()
 
     tuned = from_unconstrained(spec, z, base).validate()
-    (out / "tuned_params.json").write_text(json.dumps(params_to_json(tuned), indent=1))
-    report = {"loss": history, "tuned": {n: float(getattr(tuned, n)) for n in spec.tune}}
-    report["held_out"] = _held_out(spec, loss_fn, base, tuned, sweep)
-    (out / "report.json").write_text(json.dumps(report, indent=1))
+    params_file.write(out / "tuned_params.json", tuned)
+    report = {"loss": history, "tuned": {n: float(tuned.get(n)) for n in spec.tune}}
+    report["held_out"] = _held_out(spec, loss_fn, base, tuned, best_sweep)
+    files.atomic_write(out / "report.json", json.dumps(report, indent=1))
     _plot_loss(out / "loss.png", history)
     return report
 
 
-def _held_out(spec: TuneSpec, loss_fn, base, tuned, sweep) -> dict:
+def best_sweep_setting(sweep: str | Path) -> dict[str, float]:
+    """The varied fields of a finished sweep's best `effort_mean` setting.
+
+    Read before the first optimiser step, so a wrong `--sweep DIR` fails at once.
+    """
+    from jaxwbc.control.controller import Params
+
+    path = Path(sweep) / "summary.json"
+    summary = files.read_json(path, "sweep summary (is --sweep a finished sweep directory?)")
+    try:
+        best = summary["best"]["effort_mean"]
+    except (KeyError, TypeError):
+        raise ConfigError(
+            "--sweep", str(sweep), "a sweep summary with a best effort_mean"
+        ) from None
+    fields = {k: v for k, v in best.items() if k not in ("setting", "value")}
+    for name, value in fields.items():
+        Params.resolve(name, value)
+    return fields
+
+
+def _held_out(spec: TuneSpec, loss_fn, base, tuned, best_sweep) -> dict:
     """Metrics on operator draws never used in training: defaults, best sweep, tuned."""
     import jax
     import jax.numpy as jnp
 
     candidates = {"paper_defaults": base, "tuned": tuned}
-    if sweep is not None:
-        summary = json.loads((Path(sweep) / "summary.json").read_text())
-        best = summary["best"]["effort_mean"]
-        fields = {k: v for k, v in best.items() if k not in ("setting", "value")}
-        candidates["best_sweep"] = dataclasses.replace(
-            base, **{k: jnp.asarray(v, base.alpha_a.dtype) for k, v in fields.items()}
+    if best_sweep is not None:
+        dtype = base.admittance.alpha_a.dtype
+        candidates["best_sweep"] = base.replace(
+            **{k: jnp.asarray(v, dtype) for k, v in best_sweep.items()}
         ).validate()
     keys = _keys(spec, 1, 0, spec.held_out)
     evaluate = jax.jit(lambda z: loss_fn(z, keys))

@@ -1,4 +1,7 @@
-"""Export the single-step controller as one file that runs with jax alone.
+"""The artifact format: the single-step controller as one file that runs with jax alone.
+
+This module writes it (`export`, `save`) and checks its framing (`read_header`);
+`jaxwbc.export.loader` deserialises it, `jaxwbc.export.command` is `jaxwbc export`.
 
 Artifact layout (little-endian):
 
@@ -22,7 +25,9 @@ that a 500 Hz loop moves three arrays per step, not dozens.
   at the offsets the header gives (booleans and integers as 0/1 and exact integers);
 - `state`: the controller state, opaque to the caller: feed each call's output state
   to the next call (it can stay on the device);
-- `params` (tunable variant only): every `Params` leaf, raveled;
+- `params` (tunable variant only): every `Params` leaf, raveled ("params.admittance.alpha_a",
+  ...; the header's "params" holds their values as a parameter file does, a table per
+  group: see `jaxwbc.params_file`);
 - `output`: the command (wheel speeds, joint speeds) and every `Info` field.
 
 Every vector has the artifact's dtype; the header's entries (name, offset, shape,
@@ -48,10 +53,11 @@ import jax
 import jax.numpy as jnp
 import numpy as np
 
-from jaxwbc import __version__
+from jaxwbc import __version__, files, params_file
 from jaxwbc.control import controller as ctl
-from jaxwbc.control.robot import Robot
-from jaxwbc.errors import ConfigError
+from jaxwbc.control.robot import N_JOINTS, N_WHEELS, Robot
+from jaxwbc.errors import ArtifactError, ConfigError
+from jaxwbc.export.packing import flatten, layout, pack, unflatten, unpack
 
 MAGIC = b"JAXWBC\x00\x01"
 FORMAT_VERSION = 1
@@ -107,112 +113,6 @@ _HEAD_DOC = {
 }
 
 
-class ArtifactError(ValueError):
-    """An artifact failed one of the checks of `load`; the message says which."""
-
-
-# --- flat named views of the controller's pytrees ----------------------------------
-
-
-def _path_name(path) -> str:
-    return ".".join(str(getattr(key, "name", getattr(key, "key", key))) for key in path)
-
-
-def flatten(prefix: str, tree) -> dict[str, jax.Array]:
-    """{"prefix.field[.sub]": leaf} for a NamedTuple / dataclass pytree."""
-    leaves = jax.tree_util.tree_flatten_with_path(tree)[0]
-    return {f"{prefix}.{_path_name(path)}": leaf for path, leaf in leaves}
-
-
-def unflatten(prefix: str, template, named: Mapping[str, jax.Array]):
-    """Inverse of `flatten`, with the structure (and static fields) of `template`."""
-    paths, treedef = jax.tree_util.tree_flatten_with_path(template)
-    return jax.tree_util.tree_unflatten(
-        treedef, [named[f"{prefix}.{_path_name(path)}"] for path, _ in paths]
-    )
-
-
-def layout(named: Mapping[str, jax.Array], docs: Mapping[str, tuple[str, str]]) -> dict:
-    """Header entry of one packed vector: its size and where each named array lies.
-
-    Names are laid out in sorted order, the order in which jax flattens a dict, so a
-    layout computed from `jax.eval_shape` agrees with the one `pack` writes.
-    """
-    fields, offset = [], 0
-    for name, value in sorted(named.items()):
-        field = name.split(".", 1)[-1].split(".")[0]
-        unit, frame = docs.get(field, ("", ""))
-        dtype = jnp.dtype(value.dtype)
-        kind = (
-            "bool"
-            if dtype == jnp.bool_
-            else "int"
-            if jnp.issubdtype(dtype, jnp.integer)
-            else "float"
-        )
-        size = int(np.prod(value.shape))
-        fields.append(
-            {"name": name, "offset": offset, "shape": list(value.shape), "kind": kind,
-             "dtype": str(dtype), "unit": unit, "frame": frame}
-        )  # fmt: skip
-        offset += size
-    return {"size": offset, "fields": fields}
-
-
-def pack(named: Mapping[str, jax.Array], dtype) -> jax.Array:
-    """Ravel and concatenate named arrays, in sorted name order, into one vector."""
-    return jnp.concatenate(
-        [jnp.ravel(jnp.asarray(named[name])).astype(dtype) for name in sorted(named)]
-    )
-
-
-def unpack(vector, vector_layout: Mapping) -> dict:
-    """Inverse of `pack`: the named arrays, back in their own shapes and dtypes."""
-    named = {}
-    for field in vector_layout["fields"]:
-        size = int(np.prod(field["shape"]))
-        chunk = vector[field["offset"] : field["offset"] + size].reshape(field["shape"])
-        if field["kind"] != "float":  # integers and booleans travel as exact floats
-            chunk = chunk.round()
-        named[field["name"]] = chunk.astype(field["dtype"])
-    return named
-
-
-# --- export --------------------------------------------------------------------------
-
-
-def params_to_json(params: ctl.Params) -> dict:
-    """Every field of `params` as JSON values (lists for arrays)."""
-    return {
-        f.name: (
-            getattr(params, f.name)
-            if f.metadata.get("static")
-            else np.asarray(getattr(params, f.name)).tolist()
-        )
-        for f in dataclasses.fields(params)
-    }
-
-
-def load_params(path: str | Path, dtype=None) -> ctl.Params:
-    """`Params.default(**overrides)` with the overrides read from a JSON or TOML file.
-
-    A file may give any subset of the fields; unknown names or bad values raise
-    `ConfigError` naming the field. A JSON file written by `params_to_json` round-trips.
-    """
-    path = Path(path)
-    text = path.read_text()
-    if path.suffix == ".toml":
-        import tomllib
-
-        overrides = tomllib.loads(text)
-        overrides = overrides.get("params", overrides)
-    else:
-        overrides = json.loads(text)
-    if not isinstance(overrides, dict):
-        raise ConfigError(str(path), type(overrides).__name__, "a table of Params fields")
-    return ctl.Params.default(dtype, **overrides)
-
-
 def _templates(params, robot, max_obstacles, dtype):
     obs = ctl.Observation.create(
         np.zeros(6), np.zeros(3), np.asarray(robot.q_home), max_obstacles=max_obstacles, dtype=dtype
@@ -245,7 +145,7 @@ def build_function(params: ctl.Params, robot: Robot, variant: str, max_obstacles
 
     output_named = jax.eval_shape(
         lambda: (
-            flatten("command", ctl.Command(jnp.zeros(2, dtype), jnp.zeros(6, dtype)))
+            flatten("command", ctl.Command(jnp.zeros(N_WHEELS, dtype), jnp.zeros(N_JOINTS, dtype)))
             | flatten("info", ctl.step(params, robot, state_template, obs_template, 0.002)[2])
         )
     )
@@ -298,7 +198,7 @@ def export(
         if variant == "baked"
         else "state, output = step(input, state, params)",
         "vectors": layouts,
-        "params": params_to_json(params),
+        "params": params_file.to_json(params),
         "robot": {
             f.name: np.asarray(getattr(robot, f.name)).tolist() for f in dataclasses.fields(robot)
         },
@@ -317,65 +217,7 @@ def _checksum(header: Mapping, payload: bytes) -> str:
 
 def save(path: str | Path, artifact: bytes) -> Path:
     """Write atomically: a reader never sees a half-written artifact."""
-    path = Path(path)
-    partial = path.with_name(path.name + ".partial")
-    partial.write_bytes(artifact)
-    partial.replace(path)
-    return path
-
-
-# --- load ----------------------------------------------------------------------------
-
-
-class LoadedController:
-    """A deserialised artifact: `state, output = loaded(input, state[, params])`."""
-
-    def __init__(self, header: dict, exported):
-        self.header = header
-        self.dtype = np.dtype(header["dtype"])
-        self.layouts = header["vectors"]
-        self._exported = exported
-        self._call = jax.jit(exported.call)
-
-    def zero_state(self) -> np.ndarray:
-        """A state vector of the right size (use with reset = True on the first call)."""
-        return np.zeros(self.layouts["state"]["size"], self.dtype)
-
-    def pack_input(self, obs: ctl.Observation, dt: float, reset: bool) -> np.ndarray:
-        """The input vector for one call, from an `Observation`."""
-        named = {"reset": reset, "dt": dt} | {f"obs.{k}": v for k, v in obs._asdict().items()}
-        vector = np.zeros(self.layouts["input"]["size"], self.dtype)
-        for field in self.layouts["input"]["fields"]:
-            size = int(np.prod(field["shape"]))
-            vector[field["offset"] : field["offset"] + size] = np.ravel(named[field["name"]])
-        return vector
-
-    def params_vector(self, params: ctl.Params | None = None) -> np.ndarray:
-        """The params vector of a tunable artifact: `params`, or the ones exported."""
-        if "params" not in self.layouts:
-            raise ConfigError("params", "given", "only a tunable artifact takes Params")
-        if params is None:
-            values = self.header["params"]
-            named = {f["name"]: values[f["name"][7:]] for f in self.layouts["params"]["fields"]}
-        else:
-            named = flatten("params", params)
-        return np.asarray(pack(named, self.dtype))
-
-    def unpack_output(self, output) -> dict[str, np.ndarray]:
-        """{"command.wheel_speeds": ..., "info.fault": ...} from an output vector."""
-        return unpack(np.asarray(output), self.layouts["output"])
-
-    def unpack_state(self, state) -> dict[str, np.ndarray]:
-        """{"state.tank_energy": ...} from a state vector (for logging)."""
-        return unpack(np.asarray(state), self.layouts["state"])
-
-    def __call__(self, input_vector, state_vector, params_vector=None):
-        args = (input_vector, state_vector)
-        if "params" in self.layouts:
-            if params_vector is None:
-                raise ConfigError("params_vector", None, "required by a tunable artifact")
-            args += (params_vector,)
-        return self._call(*args)
+    return files.atomic_write(path, artifact)
 
 
 def read_header(data: bytes) -> tuple[dict, bytes]:
@@ -412,78 +254,6 @@ def read_header(data: bytes) -> tuple[dict, bytes]:
     return header, payload
 
 
-def bind_lapack_kernels() -> None:
-    """Make jaxlib bind its LAPACK kernels before a deserialised module runs.
-
-    jaxlib binds them when it first lowers a linear-algebra operation; a deserialised
-    module lowers none, so in a fresh process its LAPACK custom calls (Cholesky,
-    eigh, triangular solve) would jump to unbound kernels: a segmentation fault,
-    measured with jax 0.9.2. Lowering one small Cholesky (not even compiling it) binds
-    them all.
-    """
-    jax.jit(jnp.linalg.cholesky).lower(jnp.eye(2))
-
-
-def load(path: str | Path, *, check_versions: bool = True) -> LoadedController:
-    """Read, check and deserialise an artifact written by `export` / `jaxwbc export`.
-
-    Checks, in order: magic, lengths (truncation), header JSON, format version,
-    checksum, the jax version (the serialisation is only guaranteed within the
-    compatibility window of jax.export; a different jax raises unless
-    check_versions=False), the platform and the float64 setting of this process.
-
-    Raises:
-        ArtifactError: naming the check that failed and what was expected.
-    """
-    header, payload = read_header(Path(path).read_bytes())
-    if check_versions and header["jax_version"] != jax.__version__:
-        raise ArtifactError(
-            f"version mismatch: artifact exported with jax {header['jax_version']}, "
-            f"this process runs jax {jax.__version__} (pass check_versions=False to try)"
-        )
-    platform = jax.default_backend()
-    if platform not in header["platforms"]:
-        raise ArtifactError(
-            f"platform mismatch: artifact for {header['platforms']}, this process runs {platform}"
-        )
-    if header["dtype"] == "float64" and not jax.config.jax_enable_x64:
-        raise ArtifactError(
-            "dtype mismatch: a float64 artifact needs jax_enable_x64 = True in this process"
-        )
-    bind_lapack_kernels()
-    try:
-        exported = jax.export.deserialize(bytearray(payload))
-    except Exception as error:  # the payload passed the checksum: a jax incompatibility
-        raise ArtifactError(
-            f"cannot deserialise the payload with jax {jax.__version__}: {error}"
-        ) from error
-    return LoadedController(header, exported)
-
-
 def export_to_file(path, params, robot=None, **options) -> Path:
     """`export` and `save` in one call."""
     return save(path, export(params, robot, **options))
-
-
-def command(args) -> int:
-    """`jaxwbc export`: the CLI handler (arguments parsed in `jaxwbc.cli`)."""
-    jax.config.update("jax_enable_x64", args.dtype == "float64")
-    dtype = jnp.dtype(args.dtype)
-    params = load_params(args.params, dtype) if args.params else ctl.Params.default(dtype)
-    path = export_to_file(
-        args.out,
-        params,
-        Robot.mir100_ur10e(dtype),
-        variant="tunable" if args.tunable else "baked",
-        dtype=dtype,
-        platforms=tuple(args.platform or ["cpu"]),
-        max_obstacles=args.max_obstacles,
-    )
-    header, _ = read_header(path.read_bytes())
-    print(
-        f"wrote {path} ({path.stat().st_size} bytes): {header['variant']} {header['dtype']} "
-        f"step for {header['platforms']}, {header['signature']} with "
-        + ", ".join(f"{name} ({v['size']})" for name, v in header["vectors"].items())
-        + f", jax {header['jax_version']}"
-    )
-    return 0

@@ -1,0 +1,96 @@
+"""Reading the files a user names and writing the files jaxwbc produces.
+
+Reading: a missing file, an unreadable one, or text that is not valid TOML / JSON raises
+`FileError` naming the path and the problem (one line), never a bare
+`FileNotFoundError` or `JSONDecodeError`.
+
+Writing: every file the package writes goes through `atomic_write` (or `atomic_savez`):
+the bytes go to `NAME.partial`, are flushed and fsync'ed, and the partial file is renamed
+over the target. A reader (or a resumed run after a crash or `kill -9`) sees the old
+file or the whole new one, never half of one; the fsync orders the data before the
+rename, so a power loss cannot leave a renamed but empty file either.
+"""
+
+from __future__ import annotations
+
+import io
+import json
+import os
+import tomllib
+from pathlib import Path
+
+from jaxwbc.errors import FileError
+
+
+def read_bytes(path: str | Path, what: str = "file") -> bytes:
+    """The bytes of `path`; a missing or unreadable file raises `FileError`."""
+    path = Path(path)
+    try:
+        return path.read_bytes()
+    except FileNotFoundError:
+        raise FileError(path, f"no such {what}") from None
+    except IsADirectoryError:
+        raise FileError(path, f"is a directory, expected a {what}") from None
+    except OSError as error:
+        raise FileError(path, f"cannot read the {what}: {error.strerror}") from None
+
+
+def read_text(path: str | Path, what: str = "file") -> str:
+    """The UTF-8 text of `path` (errors as `read_bytes`, and for text that is not UTF-8)."""
+    data = read_bytes(path, what)
+    try:
+        return data.decode("utf-8")
+    except UnicodeDecodeError as error:
+        raise FileError(path, f"not a text file ({error.reason} at byte {error.start})") from None
+
+
+def parse_toml(text: str, source: str) -> dict:
+    """TOML text as a dict; malformed text raises `FileError` naming `source`."""
+    try:
+        return tomllib.loads(text)
+    except tomllib.TOMLDecodeError as error:
+        raise FileError(source, f"not valid TOML: {error}") from None
+
+
+def parse_json(text: str, source: str):
+    """JSON text as Python values; malformed text raises `FileError` naming `source`."""
+    try:
+        return json.loads(text)
+    except json.JSONDecodeError as error:
+        raise FileError(
+            source, f"not valid JSON: {error.msg} (line {error.lineno}, column {error.colno})"
+        ) from None
+
+
+def read_toml(path: str | Path, what: str = "TOML file") -> dict:
+    return parse_toml(read_text(path, what), str(path))
+
+
+def read_json(path: str | Path, what: str = "JSON file"):
+    return parse_json(read_text(path, what), str(path))
+
+
+def atomic_write(path: str | Path, data: bytes | str) -> Path:
+    """Write `data` to `path` atomically and durably (module docstring)."""
+    path = Path(path)
+    if isinstance(data, str):
+        data = data.encode()
+    partial = path.with_name(path.name + ".partial")
+    try:
+        with open(partial, "wb") as f:
+            f.write(data)
+            f.flush()
+            os.fsync(f.fileno())
+        os.replace(partial, path)
+    except OSError as error:
+        raise FileError(path, f"cannot write: {error.strerror}") from None
+    return path
+
+
+def atomic_savez(path: str | Path, *, compressed: bool = False, **arrays) -> Path:
+    """`numpy.savez` (or `savez_compressed`) of `arrays` to `path`, through `atomic_write`."""
+    import numpy as np
+
+    buffer = io.BytesIO()
+    (np.savez_compressed if compressed else np.savez)(buffer, **arrays)
+    return atomic_write(path, buffer.getvalue())

@@ -1,0 +1,191 @@
+"""The per-rollout metrics, as running accumulators in the loop's carry.
+
+Every metric is exact at the control rate and fixed-size under `jit` and `vmap`: the
+loop folds each control step into `Accumulators` (`accumulate`) and `summarise` turns
+them into `Metrics` at the end, so nothing is computed from the (decimated) log.
+
+The 95th percentile of |F_h| comes from a fixed histogram (`FORCE_BINS` bins of
+`FORCE_BIN_WIDTH` N, the last one open-ended), interpolated linearly inside the bin:
+exact to the bin width (0.25 N) up to 128 N, but piecewise constant in the parameters
+(its gradient is zero: tune on `effort_mean` or `effort_impulse`, which are smooth).
+"""
+
+from __future__ import annotations
+
+from typing import NamedTuple
+
+import jax
+import jax.numpy as jnp
+
+from jaxwbc.control.controller import Command, Info
+from jaxwbc.control.robot import N_JOINTS, N_WHEELS
+from jaxwbc.sim.plant import Sense
+
+FORCE_BINS = 512
+FORCE_BIN_WIDTH = 0.25  # N
+TANK_AT_EPS_TOLERANCE = 1e-3  # J: the tank counts as empty within this of eps
+
+
+class Metrics(NamedTuple):
+    """Per-rollout summary (scalars unless noted; a batch adds leading axes)."""
+
+    effort_mean: jax.Array  # N: mean |F_h| over the rollout
+    effort_p95: jax.Array  # N: 95th percentile of |F_h| (histogram, see module doc)
+    effort_max: jax.Array  # N
+    effort_impulse: jax.Array  # N s: integral of |F_h| dt
+    completion_time: jax.Array  # s: when the far end last entered the goal tolerance
+    # (inf if it is not within it at the end)
+    tracking_error_rms: jax.Array  # m: RMS of |p_ref - p_end| (hand reference vs plank)
+    tracking_error_max: jax.Array  # m
+    tank_min: jax.Array  # J
+    time_at_eps: jax.Array  # s: time with T <= eps + TANK_AT_EPS_TOLERANCE
+    distance_min: jax.Array  # m: least plank-obstacle distance (inf with no obstacle)
+    violation_safety: jax.Array  # m^2: worst max(0, -h) of the plank-obstacle CBFs
+    violation_inner_cylinder: jax.Array  # m^2
+    violation_outer_cylinder: jax.Array  # m^2
+    violation_joint_limits: jax.Array  # rad
+    joint_speed_peak: jax.Array  # (N_JOINTS,) rad/s: max |commanded joint speed|
+    wheel_speed_peak: jax.Array  # (N_WHEELS,) rad/s: max |commanded wheel speed|
+    jerk_rms: jax.Array  # m/s^3: RMS jerk of the plank's far end (the operator's hand)
+    qp_faults: jax.Array  # () int32: control steps with Info.fault != 0
+
+
+class Accumulators(NamedTuple):
+    """The running sums, extrema and histogram behind `Metrics`."""
+
+    force_sum: jax.Array  # () N
+    force_max: jax.Array  # () N
+    force_hist: jax.Array  # (FORCE_BINS,) counts
+    track_sq_sum: jax.Array  # () m^2
+    track_max: jax.Array  # () m
+    last_far_time: jax.Array  # () s: end of the last step spent outside the goal tolerance
+    goal_distance: jax.Array  # () m: at the last step
+    tank_min: jax.Array  # () J
+    eps_steps: jax.Array  # () int32
+    distance_min: jax.Array  # () m
+    violation: jax.Array  # (4,) safety, inner, outer cylinder, joint limits
+    joint_peak: jax.Array  # (N_JOINTS,) rad/s
+    wheel_peak: jax.Array  # (N_WHEELS,) rad/s
+    jerk_sq_sum: jax.Array  # () m^2/s^6
+    v_prev: jax.Array  # (3,) m/s: far-end velocity at the last step
+    a_prev: jax.Array  # (3,) m/s^2
+    faults: jax.Array  # () int32
+
+
+def initial(sense: Sense) -> Accumulators:
+    """The accumulators before the first step."""
+    dtype = sense.p_end.dtype
+    zero = jnp.zeros((), dtype)
+    return Accumulators(
+        force_sum=zero,
+        force_max=zero,
+        force_hist=jnp.zeros((FORCE_BINS,), dtype),
+        track_sq_sum=zero,
+        track_max=zero,
+        last_far_time=zero,
+        goal_distance=zero,
+        tank_min=jnp.asarray(jnp.inf, dtype),
+        eps_steps=jnp.zeros((), jnp.int32),
+        distance_min=jnp.asarray(jnp.inf, dtype),
+        violation=jnp.zeros((4,), dtype),
+        joint_peak=jnp.zeros((N_JOINTS,), dtype),
+        wheel_peak=jnp.zeros((N_WHEELS,), dtype),
+        jerk_sq_sum=zero,
+        v_prev=sense.v_end,
+        a_prev=jnp.zeros((3,), dtype),
+        faults=jnp.zeros((), jnp.int32),
+    )
+
+
+def accumulate(
+    acc: Accumulators,
+    *,
+    step: jax.Array,
+    time: jax.Array,
+    dt: float,
+    sense: Sense,
+    force: jax.Array,
+    p_ref: jax.Array,
+    goal: jax.Array,
+    goal_tolerance: jax.Array,
+    obstacle_mask: jax.Array,
+    command: Command,
+    info: Info,
+    tank_energy_min: jax.Array,
+) -> Accumulators:
+    """Fold control step `step` (at `time`) into the accumulators."""
+    dtype = sense.p_end.dtype
+    magnitude = jnp.sqrt(force @ force + jnp.finfo(dtype).tiny)
+    bin_index = jnp.clip((magnitude / FORCE_BIN_WIDTH).astype(jnp.int32), 0, FORCE_BINS - 1)
+    error = jnp.linalg.norm(p_ref - sense.p_end)
+    goal_distance = jnp.linalg.norm(sense.p_end - goal)
+    distance = jnp.min(jnp.where(obstacle_mask, info.distance, jnp.inf))
+    h_safety = jnp.min(jnp.where(obstacle_mask, info.h_safety, jnp.inf))
+    h = jnp.stack(
+        [
+            jnp.where(jnp.isfinite(h_safety), h_safety, 0.0),
+            info.h_inner_cylinder,
+            info.h_outer_cylinder,
+            jnp.min(info.h_joint_limits),
+        ]
+    )
+    acceleration = (sense.v_end - acc.v_prev) / dt
+    jerk = (acceleration - acc.a_prev) / dt
+    warm = step >= 2  # jerk needs two earlier velocities
+    return Accumulators(
+        force_sum=acc.force_sum + magnitude,
+        force_max=jnp.maximum(acc.force_max, magnitude),
+        force_hist=acc.force_hist.at[bin_index].add(1.0),
+        track_sq_sum=acc.track_sq_sum + error**2,
+        track_max=jnp.maximum(acc.track_max, error),
+        last_far_time=jnp.where(goal_distance > goal_tolerance, time + dt, acc.last_far_time),
+        goal_distance=goal_distance,
+        tank_min=jnp.minimum(acc.tank_min, info.tank_energy),
+        eps_steps=acc.eps_steps
+        + (info.tank_energy <= tank_energy_min + TANK_AT_EPS_TOLERANCE).astype(jnp.int32),
+        distance_min=jnp.minimum(acc.distance_min, distance),
+        violation=jnp.maximum(acc.violation, jnp.maximum(-h, 0.0)),
+        joint_peak=jnp.maximum(acc.joint_peak, jnp.abs(command.joint_speeds)),
+        wheel_peak=jnp.maximum(acc.wheel_peak, jnp.abs(command.wheel_speeds)),
+        jerk_sq_sum=acc.jerk_sq_sum + jnp.where(warm, jerk @ jerk, 0.0),
+        v_prev=sense.v_end,
+        a_prev=acceleration,
+        faults=acc.faults + (info.fault != 0).astype(jnp.int32),
+    )
+
+
+def histogram_percentile(hist: jax.Array, fraction: float, bin_width: float) -> jax.Array:
+    """The `fraction` quantile of a histogram of `bin_width` bins, linear inside a bin."""
+    cumulative = jnp.cumsum(hist)
+    target = fraction * cumulative[-1]
+    bins = hist.shape[0]
+    index = jnp.clip(jnp.searchsorted(cumulative, target), 0, bins - 1)
+    below = jnp.where(index > 0, cumulative[jnp.maximum(index - 1, 0)], 0.0)
+    inside = jnp.maximum(hist[index], 1.0)
+    return (index + jnp.clip((target - below) / inside, 0.0, 1.0)) * bin_width
+
+
+def summarise(acc: Accumulators, steps: jax.Array, dt: float, goal_tolerance) -> Metrics:
+    """The metrics after `steps` control steps."""
+    count = jnp.maximum(steps, 1).astype(acc.force_sum.dtype)
+    done = acc.goal_distance <= goal_tolerance
+    return Metrics(
+        effort_mean=acc.force_sum / count,
+        effort_p95=histogram_percentile(acc.force_hist, 0.95, FORCE_BIN_WIDTH),
+        effort_max=acc.force_max,
+        effort_impulse=acc.force_sum * dt,
+        completion_time=jnp.where(done, acc.last_far_time, jnp.inf),
+        tracking_error_rms=jnp.sqrt(acc.track_sq_sum / count),
+        tracking_error_max=acc.track_max,
+        tank_min=acc.tank_min,
+        time_at_eps=acc.eps_steps.astype(acc.force_sum.dtype) * dt,
+        distance_min=acc.distance_min,
+        violation_safety=acc.violation[0],
+        violation_inner_cylinder=acc.violation[1],
+        violation_outer_cylinder=acc.violation[2],
+        violation_joint_limits=acc.violation[3],
+        joint_speed_peak=acc.joint_peak,
+        wheel_speed_peak=acc.wheel_peak,
+        jerk_rms=jnp.sqrt(acc.jerk_sq_sum / jnp.maximum(count - 2, 1.0)),
+        qp_faults=acc.faults,
+    )
