@@ -94,3 +94,32 @@ def atomic_savez(path: str | Path, *, compressed: bool = False, **arrays) -> Pat
     buffer = io.BytesIO()
     (np.savez_compressed if compressed else np.savez)(buffer, **arrays)
     return atomic_write(path, buffer.getvalue())
+
+
+def append_line(path: str | Path, line: str) -> None:
+    """Append one line to a log that several processes may write: one `O_APPEND` write
+    (atomic for lines this short), fsync'ed."""
+    data = (line.rstrip("\n") + "\n").encode()
+    fd = os.open(path, os.O_WRONLY | os.O_CREAT | os.O_APPEND, 0o644)
+    try:
+        os.write(fd, data)
+        os.fsync(fd)
+    finally:
+        os.close(fd)
+
+
+def create_exclusive(path: str | Path, data: bytes | str) -> bool:
+    """Create `path` with `data` if it does not exist (`O_CREAT | O_EXCL`: of several
+    processes trying at once exactly one succeeds), durably; False if it existed."""
+    if isinstance(data, str):
+        data = data.encode()
+    try:
+        fd = os.open(path, os.O_CREAT | os.O_EXCL | os.O_WRONLY, 0o644)
+    except FileExistsError:
+        return False
+    try:
+        os.write(fd, data)
+        os.fsync(fd)
+    finally:
+        os.close(fd)
+    return True

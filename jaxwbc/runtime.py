@@ -35,7 +35,14 @@ def configure(host_device_count: int | None = None) -> str:
             "jaxwbc.runtime.configure() must run before jax initialises its backend; "
             "call it at the top of the program, before any jax computation"
         )
-    flags = os.environ.get("XLA_FLAGS", "").split()
+    os.environ["XLA_FLAGS"] = xla_flags(os.environ.get("XLA_FLAGS", ""), host_device_count)
+    return os.environ["XLA_FLAGS"]
+
+
+def xla_flags(existing: str = "", host_device_count: int | None = None) -> str:
+    """`existing` XLA_FLAGS with the CPU flags added (and the device count set): for a
+    process about to start, such as a Ray worker (`jaxwbc.sweep.cluster`)."""
+    flags = existing.split()
     for flag in CPU_FLAGS:
         name = flag.split("=")[0]
         if not any(f.split("=")[0] == name for f in flags):
@@ -45,8 +52,7 @@ def configure(host_device_count: int | None = None) -> str:
             raise ValueError(f"host_device_count={host_device_count}: must be >= 1")
         flags = [f for f in flags if not f.startswith("--xla_force_host_platform_device_count")]
         flags.append(f"--xla_force_host_platform_device_count={host_device_count}")
-    os.environ["XLA_FLAGS"] = " ".join(flags)
-    return os.environ["XLA_FLAGS"]
+    return " ".join(flags)
 
 
 def _jax_backend_started() -> bool:

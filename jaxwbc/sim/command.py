@@ -101,6 +101,9 @@ def run(args: argparse.Namespace) -> int:
 
     out = Path(args.out)
     out.mkdir(parents=True, exist_ok=True)
+    from jaxwbc import provenance
+
+    provenance.record(out, "simulate", scenario=args.scenario, plant=args.plant, seed=args.seed)
     arrays = {
         f"{label}/{name}": np.asarray(value[i])
         for name, value in log._asdict().items()

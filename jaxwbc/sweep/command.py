@@ -20,6 +20,13 @@ def add_parser(add_command) -> None:
     parser.add_argument("--resume", action="store_true",
                         help="finish the sweep already started in --out")  # fmt: skip
     parser.add_argument("--no-progress", action="store_true", help="no progress bar")
+    parser.add_argument(
+        "--ray", metavar="ADDRESS", default=None,
+        help="run one Ray task per chunk on a cluster: 'auto' (RAY_ADDRESS, as Ray's own "
+        "tools), 'local' (start one on this machine) or HOST:PORT; needs jaxwbc[ray]",
+    )  # fmt: skip
+    parser.add_argument("--task-cpus", type=int, default=1, metavar="N",
+                        help="with --ray: the CPUs (XLA devices) of each chunk task")  # fmt: skip
     parser.set_defaults(handler=run)
 
 
@@ -73,7 +80,10 @@ def run(args: argparse.Namespace) -> int:
     from jaxwbc.sweep import spec as spec_lib
 
     spec = spec_lib.load(args.spec)
-    table = run_lib.run(spec, args.out, resume=args.resume, progress=not args.no_progress)
+    table = run_lib.run(
+        spec, args.out, resume=args.resume, progress=not args.no_progress, ray=args.ray,
+        task_cpus=args.task_cpus,
+    )  # fmt: skip
     summary = files.read_json(table.parent / "summary.json")
     print(
         f"wrote {table} ({spec.settings} settings); {summary['passive_and_safe']} passive and safe"

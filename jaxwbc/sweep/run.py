@@ -3,16 +3,23 @@
 Output directory:
 
     spec.json              the canonical spec the directory was started with
+    run.json               provenance of the last driver started on it (`jaxwbc.provenance`)
     chunks/chunk_NNNNN.npz one per finished chunk, written atomically (temp + rename)
+    chunks/*.claim         chunks being computed, with their owner (`claims`)
+    chunks.log             one JSON line per computed chunk: who, where, how long
     results.csv            one row per setting: index, every varied field, every metric
     summary.json           best setting per metric; Pareto front of effort vs safety
     plots/                 each metric against each varied field (PNG)
 
-A chunk is either complete on disk or absent, so an interrupted sweep (Ctrl-C,
-kill -9) restarted with `resume=True` computes exactly the missing chunks; the table is
-assembled from the chunk files, in setting order, so nothing is lost or duplicated.
-All chunks have the same size (the last is padded with copies of its final setting,
-which are dropped), so one compiled function serves every chunk.
+Exactly once: a chunk is either complete on disk or absent, and a driver claims a chunk
+before computing it (`jaxwbc.sweep.claims`), so an interrupted sweep (Ctrl-C, kill -9)
+restarted with `resume=True` computes exactly the missing chunks, and two drivers on one
+directory (or one driver and its Ray tasks) share the chunks without computing one
+twice. The table is assembled from the chunk files, in setting order. Chunk boundaries
+depend on the spec alone; every chunk evaluates the same number of lanes (padded with
+copies of its final setting, which are dropped), so one compiled function serves every
+chunk. With `ray=...` each chunk is one Ray task (`jaxwbc.sweep.cluster`); results come
+back to the driver, which writes the files, so no shared filesystem is needed.
 """
 
 from __future__ import annotations
@@ -27,8 +34,9 @@ from pathlib import Path
 
 import numpy as np
 
-from jaxwbc import files
+from jaxwbc import files, provenance
 from jaxwbc.errors import ConfigError
+from jaxwbc.sweep import claims as claims_lib
 from jaxwbc.sweep.spec import Spec
 
 # Metrics where larger is better; every other metric is minimised.
@@ -94,14 +102,68 @@ def _keys(spec: Spec, indices: np.ndarray):
     return per_setting(np.asarray(indices))
 
 
-def run(spec: Spec, out: str | Path, *, resume: bool = False, progress: bool = True) -> Path:
-    """Run (or finish) the sweep `spec` into the directory `out`; return results.csv."""
+def chunk_layout(spec: Spec) -> tuple[int, int]:
+    """(settings per chunk, number of chunks): a function of the spec alone, so every
+    driver and worker on a directory agrees on which settings chunk c holds."""
+    chunk = min(spec.chunk, spec.settings)
+    return chunk, math.ceil(spec.settings / chunk)
+
+
+def compute_chunk(spec: Spec, index: int, devices) -> dict[str, np.ndarray]:
+    """The metric columns of chunk `index`'s settings, computed on `devices`.
+
+    Every chunk evaluates the same number of lanes (the chunk size rounded up to a
+    multiple of the devices; the last chunk padded with copies of its final setting,
+    dropped here), so one compiled function serves every chunk.
+    """
     import jax
 
     from jaxwbc.sweep.spec import batch_params
 
+    chunk, _ = chunk_layout(spec)
+    lanes = math.ceil(chunk / len(devices)) * len(devices)
+    evaluate, _ = _evaluator(spec, devices)
+    indices = np.minimum(np.arange(index * chunk, index * chunk + lanes), spec.settings - 1)
+    batch = jax.tree.map(lambda x: x[indices], batch_params(spec))
+    metrics = jax.device_get(evaluate(batch, _keys(spec, indices)))
+    valid = min((index + 1) * chunk, spec.settings) - index * chunk
+    return {k: v[:valid] for k, v in _metric_columns(metrics).items()}
+
+
+def run(
+    spec: Spec,
+    out: str | Path,
+    *,
+    resume: bool = False,
+    progress: bool = True,
+    ray: str | None = None,
+    task_cpus: int = 1,
+    stale_after: float = claims_lib.STALE_AFTER_S,
+) -> Path:
+    """Run (or finish) the sweep `spec` into the directory `out`; return results.csv.
+
+    Args:
+        spec: the sweep.
+        out: its directory (module docstring).
+        resume: finish the sweep already started in `out`, or join a driver running on
+            it (the claims share the chunks out).
+        progress: show a progress bar.
+        ray: None to compute on this process's devices; else the Ray cluster that runs
+            one task per chunk ("auto", "local" or an address; `jaxwbc.sweep.cluster`).
+        task_cpus: with Ray, the CPUs (and XLA devices) each chunk task shards over.
+        stale_after: seconds without a heartbeat after which another owner's claim is
+            taken over.
+    """
+    import jax
+
+    from jaxwbc.sweep.spec import batch_params
+
+    executor = None
+    if ray is not None:
+        from jaxwbc.sweep import cluster
+
+        executor = cluster.RayExecutor(ray, task_cpus)  # fails at once if ray is missing
     out = Path(out)
-    chunks_dir = out / "chunks"
     spec_file = out / "spec.json"
     if spec_file.exists():
         if not resume:
@@ -114,27 +176,101 @@ def run(spec: Spec, out: str | Path, *, resume: bool = False, progress: bool = T
                 str(out),
                 "the spec differs from the one this directory was started with",
             )
-    chunks_dir.mkdir(parents=True, exist_ok=True)
+    (out / "chunks").mkdir(parents=True, exist_ok=True)
     files.atomic_write(spec_file, spec.to_json())
-
-    devices = jax.devices()
-    chunk = math.ceil(min(spec.chunk, spec.settings) / len(devices)) * len(devices)
-    n_chunks = math.ceil(spec.settings / chunk)
     params = batch_params(spec)
-    pending = [c for c in range(n_chunks) if not _chunk_path(chunks_dir, c).exists()]
+    driver = _Driver(spec, out, stale_after, progress)
+    provenance.record(
+        out, "sweep", spec_text=spec.to_json(), owner=driver.claims.owner,
+        devices=executor.describe() if executor else len(jax.devices()),
+    )  # fmt: skip
+    try:
+        if executor is None:
+            _run_local(driver, jax.devices())
+        else:
+            _run_on_cluster(driver, executor)
+    finally:
+        driver.close()
+    return _assemble(spec, out, params, driver.n_chunks)
 
-    if pending:
-        evaluate, _ = _evaluator(spec, devices)
-        bar = _progress(spec.settings, n_chunks - len(pending), chunk, progress)
-        for c in pending:
-            indices = np.minimum(np.arange(c * chunk, (c + 1) * chunk), spec.settings - 1)
-            batch = jax.tree.map(lambda x, i=indices: x[i], params)
-            metrics = jax.device_get(evaluate(batch, _keys(spec, indices)))
-            valid = np.arange(c * chunk, min((c + 1) * chunk, spec.settings))
-            columns = {k: v[: valid.size] for k, v in _metric_columns(metrics).items()}
-            _write_chunk(_chunk_path(chunks_dir, c), valid, columns)
-            bar(valid.size)
-    return _assemble(spec, out, params, n_chunks)
+
+POLL_S = 0.5  # s: how often a driver with nothing left to claim looks for others' chunks
+
+
+class _Driver:
+    """One driver's view of a sweep directory: what is missing, claims, finished chunks."""
+
+    def __init__(self, spec: Spec, out: Path, stale_after: float, progress: bool):
+        self.spec = spec
+        self.folder = out / "chunks"
+        self.log = out / "chunks.log"
+        self.chunk, self.n_chunks = chunk_layout(spec)
+        self.claims = claims_lib.Claims(self.folder, claims_lib.new_owner(), stale_after)
+        self.bar = _Progress(spec.settings, self.chunk, progress)
+        self.refresh()
+
+    def missing(self) -> list[int]:
+        return [c for c in range(self.n_chunks) if not _chunk_path(self.folder, c).exists()]
+
+    def refresh(self) -> None:
+        self.bar.done(self.n_chunks - len(self.missing()))
+
+    def claim_next(self, busy=()) -> int | None:
+        """A missing chunk now claimed by this driver, or None if others hold the rest."""
+        for index in self.missing():
+            if index in busy or not self.claims.try_claim(index):
+                continue
+            if _chunk_path(self.folder, index).exists():  # finished while we looked
+                self.claims.release(index)
+                continue
+            return index
+        return None
+
+    def finish(self, index: int, columns: dict, record: dict) -> None:
+        """Write chunk `index`'s file, log who computed it, release the claim."""
+        settings = np.arange(index * self.chunk, index * self.chunk + len(columns["qp_faults"]))
+        _write_chunk(_chunk_path(self.folder, index), settings, columns)
+        entry = {"chunk": index, "owner": self.claims.owner, **record}
+        files.append_line(self.log, json.dumps(entry, sort_keys=True))
+        self.claims.release(index)
+        self.refresh()
+
+    def close(self) -> None:
+        self.claims.close()
+        self.refresh()
+        self.bar.close()
+
+
+def _run_local(driver: _Driver, devices) -> None:
+    while driver.missing():
+        index = driver.claim_next()
+        if index is None:  # the rest are claimed by live drivers: wait for them
+            time.sleep(POLL_S)
+            driver.refresh()
+            continue
+        started = time.perf_counter()
+        columns = compute_chunk(driver.spec, index, devices)
+        record = {"seconds": time.perf_counter() - started, "devices": len(devices),
+                  "where": "local"}  # fmt: skip
+        driver.finish(index, columns, record)
+
+
+def _run_on_cluster(driver: _Driver, executor) -> None:
+    in_flight: dict = {}  # Ray object ref -> chunk index
+    while True:
+        while len(in_flight) < executor.window:
+            index = driver.claim_next(busy=set(in_flight.values()))
+            if index is None:
+                break
+            in_flight[executor.submit(driver.spec, index)] = index
+        if not in_flight:
+            if not driver.missing():
+                return
+            time.sleep(POLL_S)
+            driver.refresh()
+            continue
+        for ref, (columns, record) in executor.wait(list(in_flight), POLL_S):
+            driver.finish(in_flight.pop(ref), columns, record)
 
 
 def _chunk_path(folder: Path, index: int) -> Path:
@@ -146,22 +282,27 @@ def _write_chunk(path: Path, indices: np.ndarray, columns: dict) -> None:
     files.atomic_savez(path, setting=indices, **columns)
 
 
-def _progress(total: int, done_chunks: int, chunk: int, enabled: bool):
-    from tqdm import tqdm
+class _Progress:
+    """The progress bar in settings, driven by the count of finished chunks."""
 
-    bar = tqdm(total=total, unit="setting", disable=not enabled, smoothing=0.3)
-    bar.update(min(done_chunks * chunk, total))
-    started = time.perf_counter()
-    fresh = [0]
+    def __init__(self, total: int, chunk: int, enabled: bool):
+        from tqdm import tqdm
 
-    def update(n):
-        fresh[0] += n
-        bar.update(n)
-        bar.set_postfix(settings_per_s=f"{fresh[0] / (time.perf_counter() - started):.1f}")
-        if bar.n >= total:
-            bar.close()
+        self.total, self.chunk = total, chunk
+        self.bar = tqdm(total=total, unit="setting", disable=not enabled, smoothing=0.3)
+        self.started, self.first = time.perf_counter(), None
 
-    return update
+    def done(self, chunks: int) -> None:
+        settings = min(chunks * self.chunk, self.total)
+        if self.first is None:
+            self.first = settings
+        if settings > self.bar.n:
+            self.bar.update(settings - self.bar.n)
+            rate = (settings - self.first) / (time.perf_counter() - self.started)
+            self.bar.set_postfix(settings_per_s=f"{rate:.1f}")
+
+    def close(self) -> None:
+        self.bar.close()
 
 
 def _assemble(spec: Spec, out: Path, params, n_chunks: int) -> Path:

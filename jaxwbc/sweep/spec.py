@@ -124,28 +124,17 @@ class Spec:
 
 
 def halton(n: int, d: int, seed: int) -> np.ndarray:
-    """(n, d) scrambled Halton points in [0, 1): prime bases, a random shift per seed."""
-    primes = [2, 3, 5, 7, 11, 13, 17, 19, 23, 29, 31, 37, 41, 43, 47, 53][:d]
-    if len(primes) < d:
-        raise ConfigError("vary", d, "at most 16 varied fields for the halton design")
-    points = np.empty((n, d))
-    for j, base in enumerate(primes):
-        for i in range(n):
-            f, r, k = 1.0, 0.0, i + 1
-            while k > 0:
-                f /= base
-                r += f * (k % base)
-                k //= base
-            points[i, j] = r
-    shift = np.random.default_rng(seed).random(d)  # Cranley-Patterson rotation
-    return (points + shift) % 1.0
+    """(n, d) Halton points in [0, 1) with Owen scrambling (`scipy.stats.qmc`), per seed."""
+    from scipy.stats import qmc
+
+    return qmc.Halton(d, scramble=True, rng=np.random.default_rng(seed)).random(n)
 
 
 def latin_hypercube(n: int, d: int, seed: int) -> np.ndarray:
-    """(n, d) Latin hypercube: one point in each of n strata per axis, jittered."""
-    rng = np.random.default_rng(seed)
-    strata = np.stack([rng.permutation(n) for _ in range(d)], axis=1)
-    return (strata + rng.random((n, d))) / n
+    """(n, d) Latin hypercube: one point in each of n strata per axis (`scipy.stats.qmc`)."""
+    from scipy.stats import qmc
+
+    return qmc.LatinHypercube(d, rng=np.random.default_rng(seed)).random(n)
 
 
 def from_dict(data: dict, source: str = "sweep spec") -> Spec:

@@ -50,7 +50,7 @@ from pathlib import Path
 
 import numpy as np
 
-from jaxwbc import files, params_file, tables
+from jaxwbc import files, params_file, provenance, tables
 from jaxwbc.errors import ConfigError
 from jaxwbc.sim.plant import DEFAULT_PLANT
 
@@ -258,6 +258,7 @@ def tune(
     out = Path(out)
     best_sweep = None if sweep is None else best_sweep_setting(sweep)
     out.mkdir(parents=True, exist_ok=True)
+    provenance.record(out, "tune", spec_text=spec.to_json(), devices=len(jax.devices()))
     loss_fn, base, update, optimizer = _compiled(spec)
     z = jnp.asarray(to_unconstrained(spec, base))
     opt_state = optimizer.init(z)
