@@ -46,7 +46,7 @@ def _np_params(params) -> dict:
     return {
         name: np.asarray(value, np.float64)
         for name, value in params.flat().items()
-        if not isinstance(value, bool)
+        if not isinstance(value, bool | str)
     }
 
 

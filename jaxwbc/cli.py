@@ -21,6 +21,7 @@ import sys
 
 from jaxwbc import __version__, runtime
 from jaxwbc.errors import UserError
+from jaxwbc.evaluate import command as evaluate_command
 from jaxwbc.export import command as export_command
 from jaxwbc.sim import command as sim_command
 from jaxwbc.sweep import command as sweep_command
@@ -91,6 +92,7 @@ def build_parser() -> argparse.ArgumentParser:
 
     _add_check(add_command)
     sim_command.add_parser(add_command)
+    evaluate_command.add_parser(add_command)
     sweep_command.add_parser(add_command)
     sweep_command.add_tune_parser(add_command)
     export_command.add_parser(add_command)

@@ -22,6 +22,7 @@ SPEC_KINDS = {
     "vary": ("sweep spec", "jaxwbc sweep"),
     "tune": ("tuning spec", "jaxwbc tune"),
     "operator": ("scenario", "jaxwbc simulate, or `scenario = PATH` in a spec"),
+    "scenarios": ("evaluation spec", "jaxwbc evaluate"),
 }
 
 

@@ -67,6 +67,9 @@ CASES = [
     (["export", "--params", "{unknown.json}"], "Params.alpha_b"),
     (["export", "--params", "{bad_params.json}"], "Params.beta=1.5"),
     (["export", "--out", "{no_such_dir}/c.jaxwbc"], "cannot write"),
+    (["evaluate", "{missing.toml}"], "missing.toml: no such evaluation spec"),
+    (["evaluate", "{sweep.toml}"], "run it with jaxwbc sweep"),
+    (["evaluate", "--params", "{unknown.json}", "--out", "{out}"], "Params.alpha_b"),
 ]
 
 

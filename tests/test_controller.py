@@ -444,3 +444,30 @@ def test_observation_create_checks_every_shape(arguments, field):
     arguments = tuple(q.get(a, a) if isinstance(a, str) and a in q else a for a in arguments)
     with pytest.raises(ConfigError, match=field):
         jaxwbc.Observation.create(*arguments)
+
+
+def test_the_vector_law_uses_one_intention_and_the_vector_magnitude():
+    params = PARAMS.replace(adaptation="vector").validate()
+    velocity = np.array([0.2, -0.1, 0.0, 0.0, 0.0, 0.05])
+    force = np.array([12.0, 3.0, -1.0, 0.5, 0.0, -2.0])
+    adapted = admittance.adapt(params.admittance, jnp.asarray(velocity), jnp.asarray(force))
+    mass_f = np.asarray(PARAMS.admittance.mass_default)
+    damping_f = np.asarray(PARAMS.admittance.damping_default)
+    xdd = (force - damping_f * velocity) / mass_f
+    magnitude = np.linalg.norm(xdd)
+    accelerating = xdd @ velocity >= 0
+    assert accelerating  # this push speeds the task vector up as a whole
+    expected = np.clip(damping_f - float(PARAMS.admittance.alpha_a) * magnitude,
+                       PARAMS.admittance.damping_min, PARAMS.admittance.damping_max)  # fmt: skip
+    np.testing.assert_allclose(adapted.damping, expected, rtol=1e-12)
+    np.testing.assert_array_equal(adapted.intention, np.ones(6))
+    # per axis, the y axis (xdd_y xd_y < 0) would be decelerating instead
+    per_axis = admittance.adapt(PARAMS.admittance, jnp.asarray(velocity), jnp.asarray(force))
+    assert int(per_axis.intention[1]) == admittance.DECELERATING
+
+
+def test_the_paper_preset_is_the_papers_reading():
+    paper = jaxwbc.Params.paper()
+    np.testing.assert_array_equal(paper.motion.qdot_weight, np.ones(8))
+    assert paper.barriers.safety_arm_only is True and paper.admittance.adaptation == "vector"
+    assert float(paper.admittance.alpha_a) == float(PARAMS.admittance.alpha_a)

@@ -61,7 +61,7 @@ def test_designs_cover_their_ranges():
     assert set(points) == {"alpha_a", "alpha_d", "beta", "eta"}
     for axis in spec.axes:
         values = points[axis.field]
-        assert values.shape == (1024,)
+        assert values.shape == (spec.settings,)
         assert values.min() >= axis.low and values.max() <= axis.high
         # space-filling: every tenth of the (log-)range holds about a tenth of the points
         if axis.scale == "log":
@@ -69,7 +69,8 @@ def test_designs_cover_their_ranges():
         else:
             unit = (values - axis.low) / (axis.high - axis.low)
         counts = np.histogram(unit, bins=10, range=(0, 1))[0]
-        assert counts.min() >= 90 and counts.max() <= 115
+        share = spec.settings / 10
+        assert counts.min() >= 0.88 * share and counts.max() <= 1.12 * share
     lhs = spec_lib.latin_hypercube(50, 3, seed=1)
     for j in range(3):  # one point per stratum on every axis
         np.testing.assert_array_equal(np.sort(np.floor(lhs[:, j] * 50)), np.arange(50))
@@ -86,12 +87,12 @@ def test_summary_pareto_front_matches_brute_force():
         "effort_mean": rng.uniform(1, 10, n),
         "distance_min": rng.uniform(0.2, 1.0, n),
         "tank_min": np.where(rng.random(n) < 0.1, 0.4, 1.0),
-        "violation_safety": np.where(rng.random(n) < 0.1, 1e-3, 0.0),
+        "violation_safety_m": np.where(rng.random(n) < 0.1, 2e-3, 5e-4),  # tolerance 1 mm
         "qp_faults": np.where(rng.random(n) < 0.05, 3, 0),
     }
     varied = {"alpha_a": rng.uniform(0, 20, n)}
     summary = run_lib.summarise(varied, metrics, np.full(n, 0.5))
-    ok = (metrics["tank_min"] >= 0.5) & (metrics["violation_safety"] == 0) & (
+    ok = (metrics["tank_min"] >= 0.5) & (metrics["violation_safety_m"] < 1e-3) & (
         metrics["qp_faults"] == 0)  # fmt: skip
     expected = []
     for i in np.where(ok)[0]:
@@ -180,13 +181,29 @@ def test_a_2d_grid_sweep_writes_a_heat_map(tmp_path):
     assert (tmp_path / "plots" / "heatmap.png").stat().st_size > 0
 
 
-def test_shipped_specs_load_and_the_paper_one_is_the_default():
+def test_shipped_specs_load_and_the_shuttle_one_is_the_default():
     folder = Path(__file__).resolve().parents[1] / "sweeps"
     specs = {  # tune_*.toml are tuning specs (tests/test_tune.py)
         path.stem: spec_lib.load(path)
         for path in folder.glob("*.toml")
         if not path.stem.startswith("tune_")
     }
-    assert {"paper_gains", "workspace_grid"} <= set(specs)
-    assert specs["paper_gains"].to_json() == spec_lib.load(None).to_json()
+    assert {"paper_gains", "shuttle_gains", "workspace_grid"} <= set(specs)
+    assert specs["shuttle_gains"].to_json() == spec_lib.load(None).to_json()
     assert specs["workspace_grid"].settings == 32
+
+
+def test_violations_become_distances_beyond_each_barrier():
+    from jaxwbc import Params
+
+    params = Params.default()
+    r1, r2, d_min = 0.35, 1.1, 0.3
+    breach = 0.002  # m past each barrier at the worst moment
+    metrics = {
+        "violation_safety": np.array([d_min**2 - (d_min - breach) ** 2, 0.0]),
+        "violation_inner_cylinder": np.array([r1**2 - (r1 - breach) ** 2, 0.0]),
+        "violation_outer_cylinder": np.array([(r2 + breach) ** 2 - r2**2, 0.0]),
+    }
+    distances = run_lib.violation_distances(metrics, params)
+    for name in ("violation_safety_m", "violation_inner_cylinder_m", "violation_outer_cylinder_m"):
+        np.testing.assert_allclose(distances[name], [breach, 0.0], atol=1e-12)

@@ -27,6 +27,18 @@ start_delay = 0.1
 """
 
 
+def assert_gradient_matches_central_differences(loss_of_gains, gains) -> None:
+    """jax.grad against central differences (step 1e-4 relative), gain by gain."""
+    gradient = np.asarray(jax.jit(jax.grad(loss_of_gains))(gains))
+    value = jax.jit(loss_of_gains)
+    for i, name in enumerate(GAINS):
+        h = 1e-4 * max(1.0, float(gains[i]))
+        step = jnp.zeros(len(gains)).at[i].set(h)
+        central = (float(value(gains + step)) - float(value(gains - step))) / (2 * h)
+        assert abs(gradient[i]) > 1e-6, (name, gradient)  # the gain does act on the loss
+        np.testing.assert_allclose(gradient[i], central, rtol=1e-3, err_msg=name)
+
+
 def test_loss_gradient_matches_central_differences_for_every_gain():
     from jaxwbc import Params
 
@@ -52,14 +64,7 @@ def test_loss_gradient_matches_central_differences_for_every_gain():
 
     # A setting where the intention switch does not flip inside the difference step.
     gains = jnp.array([6.0, 15.0, 0.4, 0.3])
-    gradient = np.asarray(jax.jit(jax.grad(loss_of_gains))(gains))
-    value = jax.jit(loss_of_gains)
-    for i, name in enumerate(GAINS):
-        h = 1e-4 * max(1.0, float(gains[i]))
-        step = jnp.zeros(4).at[i].set(h)
-        central = (float(value(gains + step)) - float(value(gains - step))) / (2 * h)
-        assert abs(gradient[i]) > 1e-6, (name, gradient)  # the gain does act on the loss
-        np.testing.assert_allclose(gradient[i], central, rtol=1e-3, err_msg=name)
+    assert_gradient_matches_central_differences(loss_of_gains, gains)
 
 
 def test_reparameterisation_round_trips_and_keeps_every_setting_valid():
@@ -117,3 +122,55 @@ def test_the_shipped_tuning_spec_loads():
 
     spec = tune_lib.load(Path(__file__).resolve().parents[1] / "sweeps" / "tune_effort.toml")
     assert spec.tune == GAINS and spec.steps == 30 and dict(spec.weights)["tracking"] == 10.0
+
+
+GOAL_CARRY = SHORT_CARRY.replace("[operator]", '[operator]\nmodel = "goal_directed"').replace(
+    "duration = 1.6", "duration = 2.0"
+)
+
+
+def test_the_evaluation_loss_gradient_matches_central_differences():
+    """effort impulse + braking impulse + positive work under the goal-directed operator:
+    the terms a population tuning uses, through its delay line and re-planning."""
+    from jaxwbc import Params
+    from jaxwbc.sim import loop
+    from jaxwbc.sim import scenario as scenario_lib
+    from jaxwbc.sim.plant import make_plant
+
+    scenario = scenario_lib.loads(GOAL_CARRY)
+    plant = make_plant("kinematic")
+    base = Params.default()
+
+    def loss_of_gains(gains):
+        params = base.replace(**{n: gains[i] for i, n in enumerate(GAINS)})
+        metrics = loop.rollout(scenario, params, plant, checkpoint=True)[0]
+        return metrics.effort_impulse + 0.5 * metrics.braking_impulse + 0.1 * metrics.positive_work
+
+    gains = jnp.array([6.0, 15.0, 0.4, 0.3])
+    assert_gradient_matches_central_differences(loss_of_gains, gains)
+
+
+def test_a_population_descends_each_start_on_its_own():
+    from jaxwbc import Params
+
+    spec = tune_lib.from_dict({"scenario": "straight", "duration": 0.6, "steps": 1,
+                               "randomisations": 2, "population": 3, "seed": 2,
+                               "loss": {"effort_impulse": 0.1}})  # fmt: skip
+    base = Params.default()
+    starts = tune_lib.population_starts(spec, base)
+    assert starts.shape == (3, 4) and len({tuple(s) for s in starts.tolist()}) == 3
+    for z in starts:  # every start is a valid setting inside its ranges
+        params = tune_lib.from_unconstrained(spec, jnp.asarray(z), base).validate()
+        for name, low, high in spec.start:
+            assert low - 1e-9 <= float(params.get(name)) <= high + 1e-9
+    loss_fn, _, update, optimizer = tune_lib._compiled(spec)
+    keys = tune_lib._keys(spec, 0, 0, spec.randomisations)
+    z = jnp.asarray(starts)
+    _, _, values = update(z, jax.vmap(optimizer.init)(z), keys)
+    for i in range(3):  # the batched step's loss is each start's own loss
+        alone, _ = jax.jit(loss_fn)(z[i], keys)
+        np.testing.assert_allclose(values[i], alone, rtol=1e-10)
+    with pytest.raises(ConfigError, match=r"loss\.comfort"):
+        tune_lib.from_dict({"loss": {"comfort": 1.0}})
+    with pytest.raises(ConfigError, match=r"start\.beta\.high"):
+        tune_lib.from_dict({"population": 4, "start": {"beta": {"low": 0.5, "high": 0.2}}})

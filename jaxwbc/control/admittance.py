@@ -2,7 +2,14 @@
 
 Per task axis i (three linear, three angular, world frame) the admittance is
 M_i xdd_i + D_i xd_i = F_i. Its mass and damping follow the operator's intention
-(paper eqs. damping_adapt and inertia_adapt, after Lecours et al. 2012):
+(paper eqs. damping_adapt and inertia_adapt, after Lecours et al. 2012). Two readings
+of the law (`AdmittanceParams.adaptation`):
+- "per_axis" (the default): each axis has its own intention (sign of xdd_i xd_i) and
+  its own |xdd_i|, so D is anisotropic and depends on the heading;
+- "vector" (the paper as printed): one intention from the sign of xdd . xd over the
+  whole task vector, and the vector's magnitude |xdd| (all six axes, mixed units, as
+  printed) in every axis' law.
+With |xdd| standing for the per-axis or the vector magnitude:
 
 - accelerating when the desired acceleration and the velocity agree in sign:
       D_i = D_f,i - alpha_a |xdd_i|,      M_i = M_f,i D_i / D_f,i
@@ -46,11 +53,12 @@ from typing import NamedTuple
 import jax
 import jax.numpy as jnp
 
-from jaxwbc.control.fields import ParamGroup, group, param
+from jaxwbc.control.fields import ParamGroup, flag, group, param
 from jaxwbc.control.robot import N_TWIST
 
 ACCELERATING = 1
 DECELERATING = -1
+ADAPTATIONS = ("per_axis", "vector")
 
 _LINEAR_ANGULAR = "kg (x, y, z), kg m^2 (roll, pitch, yaw)"
 _DAMPING_UNIT = "N s/m (x, y, z), N m s/rad (roll, pitch, yaw)"
@@ -104,6 +112,11 @@ class AdmittanceParams(ParamGroup):
         [80.0, 80.0, 80.0, 200.0, 200.0, 200.0], shape=(N_TWIST,), unit=_DAMPING_UNIT,
         ge="damping_default", doc="upper clamp of the adapted damping",
     )  # fmt: skip
+    adaptation: str = flag(
+        "per_axis", "per_axis: each task axis its own intention and |xdd_i|; vector: the "
+        "paper's printed law, one intention from xdd . xd and |xdd| on every axis",
+        options=ADAPTATIONS,
+    )  # fmt: skip
 
 
 class Adaptation(NamedTuple):
@@ -125,8 +138,14 @@ def adapt(params: AdmittanceParams, velocity: jax.Array, force: jax.Array) -> Ad
     """Mass and damping from the intention of each axis (module docstring)."""
     mass_f, damping_f = params.mass_default, params.damping_default
     acceleration = desired_acceleration(params, velocity, force)
-    accelerating = acceleration * velocity >= 0
-    magnitude = jnp.abs(acceleration)
+    if params.adaptation == "vector":  # static: the paper's law as printed
+        shape = jnp.shape(acceleration)
+        accelerating = jnp.broadcast_to(jnp.sum(acceleration * velocity) >= 0, shape)
+        norm = jnp.sqrt(jnp.sum(acceleration * acceleration) + jnp.finfo(acceleration.dtype).tiny)
+        magnitude = jnp.broadcast_to(norm, shape)
+    else:
+        accelerating = acceleration * velocity >= 0
+        magnitude = jnp.abs(acceleration)
     damping_acc = damping_f - params.alpha_a * magnitude
     damping_dec = damping_f + params.alpha_d * magnitude
     ratio = mass_f / damping_f

@@ -140,6 +140,17 @@ class Params:
             groups[group_name] = group_type.build(dtype, **by_group[group_name])
         return cls(**groups).validate()
 
+    @classmethod
+    def paper(cls, dtype=None, **overrides) -> Params:
+        """The paper read literally: the plain J_m^+ (W = I, so the arm leads until it
+        reaches R2 and then only the base moves, as in the paper's Fig. h_cyl2), the
+        arm-only safety row, and the adaptation law as printed (`adaptation="vector"`).
+        Everything else as `default`; keyword arguments override."""
+        import numpy as np
+
+        paper = {"qdot_weight": np.ones(N_QDOT), "safety_arm_only": True, "adaptation": "vector"}
+        return cls.default(dtype, **{**paper, **overrides})
+
     def get(self, name: str):
         """The leaf (or flag) of a flat or dotted name."""
         group_name, field = self.resolve(name)

@@ -67,10 +67,12 @@ def param(default, *, shape=(), unit="", gt=None, ge=None, lt=None, le=None, doc
     return dataclasses.field(metadata={"declaration": declaration})
 
 
-def flag(default: bool, doc: str = ""):
-    """Declare a static bool field of a group (it selects the compiled graph)."""
+def flag(default: bool | str, doc: str = "", options: tuple = (True, False)):
+    """Declare a static field of a group (it selects the compiled graph): a bool, or one
+    of `options` (strings)."""
     field = static_field(default)
-    return dataclasses.field(default=default, metadata={**field.metadata, "doc": doc})
+    metadata = {**field.metadata, "doc": doc, "options": tuple(options)}
+    return dataclasses.field(default=default, metadata=metadata)
 
 
 def group(cls):
@@ -101,7 +103,7 @@ class ParamGroup:
         }
 
     @classmethod
-    def flags(cls) -> dict[str, bool]:
+    def flags(cls) -> dict[str, bool | str]:
         return {f.name: f.default for f in dataclasses.fields(cls) if f.metadata.get("static")}
 
     @classmethod
@@ -136,9 +138,15 @@ class ParamGroup:
         names = names or (lambda name: name)
         label = lambda name: f"{where}{names(name)}"  # noqa: E731
         values = {}
+        options = {f.name: f.metadata["options"] for f in dataclasses.fields(self)
+                   if "options" in f.metadata}  # fmt: skip
         for name in type(self).flags():
-            if not isinstance(getattr(self, name), bool):
-                raise ConfigError(label(name), getattr(self, name), "must be a bool")
+            value, allowed = getattr(self, name), options[name]
+            if allowed == (True, False):
+                if not isinstance(value, bool):
+                    raise ConfigError(label(name), value, "must be a bool")
+            elif not (isinstance(value, str) and value in allowed):
+                raise ConfigError(label(name), value, f"one of {allowed}")
         for name, declaration in type(self).declarations().items():
             leaf = getattr(self, name)
             if isinstance(leaf, jax.core.Tracer):

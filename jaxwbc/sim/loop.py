@@ -3,7 +3,7 @@
 One control step at time t_k = k dt:
 
     sense = plant.observe(state)                     base pose, joints, far-end motion
-    F_h = K (p_ref(t_k) - p_end) + B (v_ref - v_end)  the operator's hand force
+    F_h = operator.act(...)                           the operator's hand force
     wrench = plant.wrench(state, sense, F_h)          the calibrated F/T reading
     command = jaxwbc.step(params, robot, ..., obs)    the controller
     state = plant.step(state, command, F_h, dt)       F_h held over the period
@@ -63,6 +63,7 @@ class Carry(NamedTuple):
     accumulators: metrics_lib.Accumulators
     step: jax.Array  # () int32 control steps done
     operator: operator_lib.Operator  # this rollout's operator (absolute waypoints)
+    operator_state: operator_lib.OperatorState  # what the goal-directed operator remembers
     start: jax.Array  # (3,) the far end's initial position (the path's start)
     sample: Log  # the last step's sample
 
@@ -100,7 +101,7 @@ def start(scenario: Scenario, params, plant: Plant, key=None, robot: Robot | Non
     obs = _observation(scenario, sense, wrench, time)
     ctrl = controller.init(params, robot, obs)
     k = scenario.obstacles.shape[0]
-    accumulators = metrics_lib.initial(sense)
+    accumulators = metrics_lib.initial(sense, operator.waypoints.shape[0])
     sample = Log(
         time=time,
         base_pose=sense.base_pose,
@@ -119,7 +120,16 @@ def start(scenario: Scenario, params, plant: Plant, key=None, robot: Robot | Non
         h_outer_cylinder=zero,
         fault=jnp.zeros((), jnp.int32),
     )
-    return Carry(state, ctrl, accumulators, jnp.zeros((), jnp.int32), operator, sense.p_end, sample)
+    return Carry(
+        plant=state,
+        controller=ctrl,
+        accumulators=accumulators,
+        step=jnp.zeros((), jnp.int32),
+        operator=operator,
+        operator_state=operator_lib.initial_state(operator, sense.p_end),
+        start=sense.p_end,
+        sample=sample,
+    )
 
 
 def _control_step(scenario: Scenario, params, plant: Plant, robot: Robot, carry: Carry) -> Carry:
@@ -127,8 +137,10 @@ def _control_step(scenario: Scenario, params, plant: Plant, robot: Robot, carry:
     sense = plant.observe(carry.plant)
     dtype = sense.p_end.dtype
     time = carry.step.astype(dtype) * dt
-    p_ref, v_ref = operator_lib.reference(carry.operator, carry.start, time)
-    force = operator_lib.hand_force(carry.operator, p_ref, v_ref, sense.p_end, sense.v_end)
+    force, p_ref, stop_index, operator_state = operator_lib.act(
+        scenario.operator_model, carry.operator, carry.operator_state, carry.start, time,
+        sense.p_end, sense.v_end, dt,
+    )  # fmt: skip
     wrench = plant.wrench(carry.plant, sense, force)
     obs = _observation(scenario, sense, wrench, time)
     command, ctrl, info = controller.step(params, robot, carry.controller, obs, dt)
@@ -148,6 +160,9 @@ def _control_step(scenario: Scenario, params, plant: Plant, robot: Robot, carry:
         command=command,
         info=info,
         tank_energy_min=params.tank.energy_min,
+        waypoints=carry.operator.waypoints,
+        start=carry.start,
+        stop_index=stop_index,
     )
     qdot = jnp.concatenate([command.wheel_speeds, command.joint_speeds])
     sample = Log(
@@ -170,7 +185,7 @@ def _control_step(scenario: Scenario, params, plant: Plant, robot: Robot, carry:
     )
     return carry._replace(
         plant=state, controller=ctrl, accumulators=accumulators, step=carry.step + 1,
-        sample=sample,
+        operator_state=operator_state, sample=sample,
     )  # fmt: skip
 
 

@@ -19,6 +19,7 @@ import jax.numpy as jnp
 
 from jaxwbc.control.controller import Command, Info
 from jaxwbc.control.robot import N_JOINTS, N_WHEELS
+from jaxwbc.sim import operator as operator_lib
 from jaxwbc.sim.plant import Sense
 
 FORCE_BINS = 512
@@ -30,9 +31,23 @@ class Metrics(NamedTuple):
     """Per-rollout summary (scalars unless noted; a batch adds leading axes)."""
 
     effort_mean: jax.Array  # N: mean |F_h| over the rollout
+    effort_p50: jax.Array  # N: median of |F_h| (histogram)
     effort_p95: jax.Array  # N: 95th percentile of |F_h| (histogram, see module doc)
     effort_max: jax.Array  # N
     effort_impulse: jax.Array  # N s: integral of |F_h| dt
+    effort_sq_impulse: jax.Array  # N^2 s: integral of |F_h|^2 dt
+    braking_impulse: jax.Array  # N s: integral of the force component opposing the motion
+    positive_work: jax.Array  # J: integral of max(0, F_h . v_end) dt, the operator's work
+    time_above_15: jax.Array  # s: time with |F_h| > 15 N
+    time_above_20: jax.Array  # s: time with |F_h| > 20 N
+    overshoot_max: jax.Array  # m: worst overshoot past a stop, along its approach
+    overshoot_mean: jax.Array  # m: mean over the stops
+    settling_time_mean: jax.Array  # s: first entry into the stop radius to the last exit,
+    # mean over the stops reached (nan if none)
+    stops_reached: jax.Array  # () int32: stops whose radius the far end entered
+    peak_speed: jax.Array  # m/s: fastest far-end speed
+    stopping_time: jax.Array  # s: from the peak speed to below 1% of it (inf if never)
+    stopping_distance: jax.Array  # m: path of the far end after the peak speed
     completion_time: jax.Array  # s: when the far end last entered the goal tolerance
     # (inf if it is not within it at the end)
     tracking_error_rms: jax.Array  # m: RMS of |p_ref - p_end| (hand reference vs plank)
@@ -51,9 +66,21 @@ class Metrics(NamedTuple):
 
 
 class Accumulators(NamedTuple):
-    """The running sums, extrema and histogram behind `Metrics`."""
+    """The running sums, extrema and histogram behind `Metrics` (n: the waypoints)."""
 
     force_sum: jax.Array  # () N
+    force_sq_sum: jax.Array  # () N^2
+    braking_sum: jax.Array  # () N
+    work_sum: jax.Array  # () W
+    above_15: jax.Array  # () int32 steps
+    above_20: jax.Array  # () int32 steps
+    overshoot: jax.Array  # (n,) m
+    first_in: jax.Array  # (n,) s: first time within the stop radius (inf: never)
+    last_out: jax.Array  # (n,) s: last time outside it after that (-inf: never left)
+    peak_speed: jax.Array  # () m/s
+    peak_time: jax.Array  # () s
+    after_peak: jax.Array  # () m: path since the peak
+    stop_time: jax.Array  # () s: first time below 1% of the peak after it (inf: not yet)
     force_max: jax.Array  # () N
     force_hist: jax.Array  # (FORCE_BINS,) counts
     track_sq_sum: jax.Array  # () m^2
@@ -72,12 +99,25 @@ class Accumulators(NamedTuple):
     faults: jax.Array  # () int32
 
 
-def initial(sense: Sense) -> Accumulators:
+def initial(sense: Sense, n_stops: int) -> Accumulators:
     """The accumulators before the first step."""
     dtype = sense.p_end.dtype
     zero = jnp.zeros((), dtype)
+    never = jnp.full((n_stops,), jnp.inf, dtype)
     return Accumulators(
         force_sum=zero,
+        force_sq_sum=zero,
+        braking_sum=zero,
+        work_sum=zero,
+        above_15=jnp.zeros((), jnp.int32),
+        above_20=jnp.zeros((), jnp.int32),
+        overshoot=jnp.zeros((n_stops,), dtype),
+        first_in=never,
+        last_out=-never,
+        peak_speed=zero,
+        peak_time=zero,
+        after_peak=zero,
+        stop_time=jnp.asarray(jnp.inf, dtype),
         force_max=zero,
         force_hist=jnp.zeros((FORCE_BINS,), dtype),
         track_sq_sum=zero,
@@ -112,10 +152,38 @@ def accumulate(
     command: Command,
     info: Info,
     tank_energy_min: jax.Array,
+    waypoints: jax.Array,
+    start: jax.Array,
+    stop_index: jax.Array,
 ) -> Accumulators:
-    """Fold control step `step` (at `time`) into the accumulators."""
+    """Fold control step `step` (at `time`) into the accumulators.
+
+    `stop_index` is the waypoint the operator walks to or pauses at (`operator.act`);
+    overshoot and settling at stop i are taken while it is i, overshoot along the
+    approach direction from the previous waypoint (`start` before the first).
+    """
     dtype = sense.p_end.dtype
-    magnitude = jnp.sqrt(force @ force + jnp.finfo(dtype).tiny)
+    tiny = jnp.finfo(dtype).tiny
+    magnitude = jnp.sqrt(force @ force + tiny)
+    speed = jnp.sqrt(sense.v_end @ sense.v_end + tiny)
+    moving = speed > 1e-3
+    direction = jnp.where(moving, sense.v_end / speed, 0.0)
+    along = force @ direction
+
+    n = waypoints.shape[0]
+    previous = jnp.concatenate([start[None, :], waypoints[:-1]])
+    approach = waypoints - previous
+    approach = approach / jnp.sqrt(jnp.sum(approach * approach, axis=1, keepdims=True) + tiny)
+    here = jnp.arange(n) == stop_index
+    past = jnp.sum((sense.p_end[None, :] - waypoints) * approach, axis=1)
+    offset = sense.p_end[None, :] - waypoints
+    inside = jnp.sqrt(jnp.sum(offset * offset, axis=1) + tiny) <= operator_lib.STOP_RADIUS
+    first_in = jnp.where(here & inside & jnp.isinf(acc.first_in), time, acc.first_in)
+    entered = jnp.isfinite(first_in)
+    last_out = jnp.where(here & entered & ~inside, time, acc.last_out)
+    new_peak = speed > acc.peak_speed
+    slowed = jnp.isinf(acc.stop_time) & (speed < 0.01 * acc.peak_speed)
+    stop_time = jnp.where(new_peak, jnp.inf, jnp.where(slowed, time, acc.stop_time))
     bin_index = jnp.clip((magnitude / FORCE_BIN_WIDTH).astype(jnp.int32), 0, FORCE_BINS - 1)
     error = jnp.linalg.norm(p_ref - sense.p_end)
     goal_distance = jnp.linalg.norm(sense.p_end - goal)
@@ -134,6 +202,18 @@ def accumulate(
     warm = step >= 2  # jerk needs two earlier velocities
     return Accumulators(
         force_sum=acc.force_sum + magnitude,
+        force_sq_sum=acc.force_sq_sum + force @ force,
+        braking_sum=acc.braking_sum + jnp.maximum(-along, 0.0),
+        work_sum=acc.work_sum + jnp.maximum(force @ sense.v_end, 0.0),
+        above_15=acc.above_15 + (magnitude > 15.0).astype(jnp.int32),
+        above_20=acc.above_20 + (magnitude > 20.0).astype(jnp.int32),
+        overshoot=jnp.where(here, jnp.maximum(acc.overshoot, past), acc.overshoot),
+        first_in=first_in,
+        last_out=last_out,
+        peak_speed=jnp.maximum(acc.peak_speed, speed),
+        peak_time=jnp.where(new_peak, time, acc.peak_time),
+        after_peak=jnp.where(new_peak, 0.0, acc.after_peak + speed * dt),
+        stop_time=stop_time,
         force_max=jnp.maximum(acc.force_max, magnitude),
         force_hist=acc.force_hist.at[bin_index].add(1.0),
         track_sq_sum=acc.track_sq_sum + error**2,
@@ -167,13 +247,32 @@ def histogram_percentile(hist: jax.Array, fraction: float, bin_width: float) -> 
 
 def summarise(acc: Accumulators, steps: jax.Array, dt: float, goal_tolerance) -> Metrics:
     """The metrics after `steps` control steps."""
-    count = jnp.maximum(steps, 1).astype(acc.force_sum.dtype)
+    dtype = acc.force_sum.dtype
+    count = jnp.maximum(steps, 1).astype(dtype)
     done = acc.goal_distance <= goal_tolerance
+    reached = jnp.isfinite(acc.first_in)
+    settling = jnp.where(reached, jnp.maximum(acc.last_out - acc.first_in, 0.0), 0.0)
+    n_reached = jnp.sum(reached)
     return Metrics(
         effort_mean=acc.force_sum / count,
+        effort_p50=histogram_percentile(acc.force_hist, 0.5, FORCE_BIN_WIDTH),
         effort_p95=histogram_percentile(acc.force_hist, 0.95, FORCE_BIN_WIDTH),
         effort_max=acc.force_max,
         effort_impulse=acc.force_sum * dt,
+        effort_sq_impulse=acc.force_sq_sum * dt,
+        braking_impulse=acc.braking_sum * dt,
+        positive_work=acc.work_sum * dt,
+        time_above_15=acc.above_15.astype(dtype) * dt,
+        time_above_20=acc.above_20.astype(dtype) * dt,
+        overshoot_max=jnp.max(acc.overshoot),
+        overshoot_mean=jnp.mean(acc.overshoot),
+        settling_time_mean=jnp.where(
+            n_reached > 0, jnp.sum(settling) / jnp.maximum(n_reached, 1), jnp.nan
+        ),
+        stops_reached=n_reached.astype(jnp.int32),
+        peak_speed=acc.peak_speed,
+        stopping_time=acc.stop_time - acc.peak_time,
+        stopping_distance=acc.after_peak,
         completion_time=jnp.where(done, acc.last_far_time, jnp.inf),
         tracking_error_rms=jnp.sqrt(acc.track_sq_sum / count),
         tracking_error_max=acc.track_max,

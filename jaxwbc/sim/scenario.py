@@ -15,6 +15,7 @@ File format (every key optional unless marked; units SI):
     base_pose = [0, 0, 0]    # x, y, theta of the wheel-axis mid-point
     q_arm = [...]            # 6 joint angles; default Robot.q_home (plank forward)
     [operator]
+    model = "scripted"       # or "goal_directed", "impulse" (see jaxwbc.sim.operator)
     waypoints = [[x, y], [x, y, dz], ...]  # required: hand waypoints; dz is the height
                              # above the plank end's starting height (default 0)
     pauses = [...]           # s after each waypoint (one per waypoint, or one for all)
@@ -23,11 +24,16 @@ File format (every key optional unless marked; units SI):
     stiffness = 400.0        # N/m hand stiffness (scalar or [x, y, z])
     damping = 20.0           # N s/m hand damping (scalar or [x, y, z])
     goal_tolerance = 0.1     # m: completed when the far end stays this close to the goal
+    reaction_delay = 0.175   # s (goal_directed): age of what the operator perceives
+    force_limit = 25.0       # N (goal_directed): most hand force
+    impulse_force = [15, 0, 0]  # N (impulse): the push, from start_delay ...
+    impulse_duration = 0.5   # s (impulse): ... for this long, then release
     [randomise]              # per-rollout draws when a key is passed to `rollout`
     stiffness_scale = [0.5, 2.0]
     damping_scale = [0.5, 1.5]
     speed_scale = [0.8, 1.2]
     waypoint_jitter = 0.05   # m
+    reaction_delay = [0.15, 0.2]  # s
     [[obstacles]]            # at most MAX_OBSTACLES, seen by the CBFs only (no collision)
     position = [x, y, z]
 """
@@ -50,16 +56,19 @@ from jaxwbc.control.robot import N_JOINTS
 from jaxwbc.errors import ConfigError
 from jaxwbc.sim import operator as operator_lib
 
-BUILTIN = ("corridor", "obstacle", "outreach", "straight")
+BUILTIN = ("corridor", "obstacle", "outreach", "straight", "shuttle", "impulse")
 MAX_OBSTACLES = 4
 PHYSICS_TIMESTEP = 0.002  # s: the shipped model's timestep
 
 _TOP_KEYS = {"name", "duration", "dt", "log_every", "start", "operator", "randomise", "obstacles"}
 _START_KEYS = {"base_pose", "q_arm"}
 _OPERATOR_KEYS = {
-    "waypoints", "pauses", "speed", "start_delay", "stiffness", "damping", "goal_tolerance",
+    "model", "waypoints", "pauses", "speed", "start_delay", "stiffness", "damping",
+    "goal_tolerance", "reaction_delay", "force_limit", "impulse_force", "impulse_duration",
 }  # fmt: skip
-_RANDOMISE_KEYS = {"stiffness_scale", "damping_scale", "speed_scale", "waypoint_jitter"}
+_RANDOMISE_KEYS = {
+    "stiffness_scale", "damping_scale", "speed_scale", "waypoint_jitter", "reaction_delay",
+}  # fmt: skip
 _OBSTACLE_KEYS = {"position"}
 
 
@@ -77,6 +86,7 @@ class Scenario:
         obstacles: (MAX_OBSTACLES, 3) obstacle points, world frame.
         obstacle_mask: (MAX_OBSTACLES,) bool.
         goal_tolerance: () m.
+        operator_model: static, one of `operator.MODELS`.
         name: static.
         dt: static control period, s.
         n_steps: static number of control steps (a multiple of log_every).
@@ -90,6 +100,7 @@ class Scenario:
     obstacles: jax.Array
     obstacle_mask: jax.Array
     goal_tolerance: jax.Array
+    operator_model: str = static_field("scripted")
     name: str = static_field("scenario")
     dt: float = static_field(0.002)
     n_steps: int = static_field(1000)
@@ -168,12 +179,26 @@ def from_dict(data: dict, dtype=None, source: str = "scenario") -> Scenario:
     stiffness = op.array("stiffness", operator_lib.DEFAULT_STIFFNESS, (3,), positive=True)
     damping = op.array("damping", operator_lib.DEFAULT_DAMPING, (3,), positive=True)
     goal_tolerance = op.number("goal_tolerance", 0.1, gt=0.0)
+    model = op.choice("model", "scripted", operator_lib.MODELS)
+    reaction_delay = op.number(
+        "reaction_delay", operator_lib.DEFAULT_REACTION_DELAY, ge=0.0, le=0.25
+    )
+    force_limit = op.number("force_limit", operator_lib.DEFAULT_FORCE_LIMIT, gt=0.0)
+    impulse_force = op.array("impulse_force", [15.0, 0.0, 0.0], (3,))
+    impulse_duration = op.number("impulse_duration", 0.5, ge=0.0)
+    if reaction_delay / dt > operator_lib.DELAY_SLOTS - 1:
+        raise ConfigError("operator.reaction_delay", reaction_delay,
+                          f"at most {operator_lib.DELAY_SLOTS - 1} control periods")  # fmt: skip
 
     rand = top.table("randomise", _RANDOMISE_KEYS)
     stiffness_scale = rand.interval("stiffness_scale", [1.0, 1.0], 1e-3)
     damping_scale = rand.interval("damping_scale", [1.0, 1.0], 1e-3)
     speed_scale = rand.interval("speed_scale", [1.0, 1.0], 1e-3)
     jitter = rand.number("waypoint_jitter", 0.0, ge=0.0)
+    delay_range = rand.interval("reaction_delay", [reaction_delay, reaction_delay], 0.0)
+    if delay_range[1] / dt > operator_lib.DELAY_SLOTS - 1:
+        raise ConfigError("randomise.reaction_delay", delay_range.tolist(),
+                          f"at most {operator_lib.DELAY_SLOTS - 1} control periods")  # fmt: skip
 
     obstacles_raw = top.get("obstacles", [])
     if not isinstance(obstacles_raw, list) or len(obstacles_raw) > MAX_OBSTACLES:
@@ -199,16 +224,22 @@ def from_dict(data: dict, dtype=None, source: str = "scenario") -> Scenario:
             start_delay=f(start_delay),
             waypoints=f(waypoints),
             pauses=f(pauses),
+            reaction_delay=f(reaction_delay),
+            force_limit=f(force_limit),
+            impulse_force=f(impulse_force),
+            impulse_duration=f(impulse_duration),
         ),
         randomisation=operator_lib.Randomisation(
             stiffness_scale=f(stiffness_scale),
             damping_scale=f(damping_scale),
             speed_scale=f(speed_scale),
             waypoint_jitter=f(jitter),
+            reaction_delay=f(delay_range),
         ),
         obstacles=f(obstacles),
         obstacle_mask=jnp.asarray(mask),
         goal_tolerance=f(goal_tolerance),
+        operator_model=model,
         name=name,
         dt=dt,
         n_steps=n_steps,

@@ -88,7 +88,9 @@ def run(args: argparse.Namespace) -> int:
     print(
         f"wrote {table} ({spec.settings} settings); {summary['passive_and_safe']} passive and safe"
     )
-    front = summary["pareto_effort_vs_distance"]
-    for point in front[:5]:
-        print("  pareto:", ", ".join(f"{k}={v:.4g}" for k, v in point.items() if k != "setting"))
+    for name in ("pareto_effort_vs_distance", "pareto_effort_vs_completion_time"):
+        front = summary.get(name, [])
+        print(f"  {name}: {len(front)} settings")
+        for point in front[:5]:
+            print("    ", ", ".join(f"{k}={v:.4g}" for k, v in point.items() if k != "setting"))
     return 0

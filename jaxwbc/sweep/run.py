@@ -41,7 +41,13 @@ from jaxwbc.sweep.spec import Spec
 
 # Metrics where larger is better; every other metric is minimised.
 MAXIMISED = {"distance_min", "tank_min"}
-SAFETY_TOLERANCE = 1e-6  # m^2: worst CBF violation that still counts as safe
+# The worst barrier violation that still counts as safe, as a distance (and an angle for
+# the joint limits). The barriers are soft (slacks with finite weights), so a push
+# against one exceeds it by micrometres: the default sweep's outer cylinder by 28 um
+# (6.2e-5 m^2 at R2 = 1.1 m). 1 mm is far below what any tracking on a real robot
+# resolves, and far above that rounding; a violation beyond it is a real breach.
+SAFETY_TOLERANCE = 1e-3  # m
+JOINT_TOLERANCE = 1e-3  # rad
 
 
 def _metric_columns(metrics) -> dict[str, np.ndarray]:
@@ -312,6 +318,7 @@ def _assemble(spec: Spec, out: Path, params, n_chunks: int) -> Path:
         raise RuntimeError(f"{out}: chunk files do not cover every setting exactly once")
     metric_names = [k for k in parts[0].files if k != "setting"]
     metrics = {k: np.concatenate([p[k] for p in parts]) for k in metric_names}
+    metrics |= violation_distances(metrics, params)
     varied = {axis.field: np.asarray(params.get(axis.field)) for axis in spec.axes}
     table = out / "results.csv"
     text = io.StringIO()
@@ -330,12 +337,30 @@ def _assemble(spec: Spec, out: Path, params, n_chunks: int) -> Path:
     return table
 
 
-def summarise(varied: dict, metrics: dict, eps: np.ndarray) -> dict:
-    """Best setting per metric; Pareto front of effort vs safety margin.
+def violation_distances(metrics: dict, params) -> dict[str, np.ndarray]:
+    """The barrier violations as distances (m): how far inside D_min of an obstacle, inside
+    R1, or outside R2 the worst moment went, from the violations of h (m^2)."""
+    settings = len(metrics["violation_safety"])
+    get = lambda name: np.broadcast_to(np.asarray(params.get(name), np.float64), (settings,))  # noqa: E731
+    d_min, r1, r2 = get("safety_distance"), get("inner_radius"), get("outer_radius")
+    safety = metrics["violation_safety"]  # h = d|d| - D^2 >= -v: d >= sqrt(D^2 - v)
+    inside = d_min**2 - safety
+    return {
+        "violation_safety_m": d_min - np.sign(inside) * np.sqrt(np.abs(inside)),
+        "violation_inner_cylinder_m": r1
+        - np.sqrt(np.maximum(r1**2 - metrics["violation_inner_cylinder"], 0.0)),
+        "violation_outer_cylinder_m": np.sqrt(r2**2 + metrics["violation_outer_cylinder"]) - r2,
+    }
 
-    The front is taken among the settings that stayed passive (tank never below eps)
-    and safe (no CBF violation beyond SAFETY_TOLERANCE, no QP fault): minimise
-    `effort_mean`, maximise `distance_min`.
+
+def summarise(varied: dict, metrics: dict, eps: np.ndarray) -> dict:
+    """Best setting per metric; Pareto fronts of effort vs safety margin and vs time.
+
+    The fronts are taken among the settings that stayed passive (tank never below eps)
+    and safe (no barrier violated by more than SAFETY_TOLERANCE metres, no joint limit by
+    more than JOINT_TOLERANCE, no QP fault): minimise `effort_mean` and maximise
+    `distance_min` (finite only: a scenario with obstacles), or minimise
+    `completion_time` (finite only: runs that finished).
     """
     best = {}
     for name, values in metrics.items():
@@ -345,30 +370,39 @@ def summarise(varied: dict, metrics: dict, eps: np.ndarray) -> dict:
         pick = finite[np.argmax(values[finite]) if name in MAXIMISED else np.argmin(values[finite])]
         best[name] = {"setting": int(pick), "value": float(values[pick]),
                       **{k: float(v[pick]) for k, v in varied.items()}}  # fmt: skip
-    violation = sum(metrics[k] for k in metrics if k.startswith("violation_"))
-    ok = (metrics["tank_min"] >= eps - 1e-9) & (violation <= SAFETY_TOLERANCE)
+    distance = np.zeros_like(metrics["effort_mean"])
+    for name in ("violation_safety_m", "violation_inner_cylinder_m", "violation_outer_cylinder_m"):
+        distance = np.maximum(distance, metrics.get(name, 0.0))
+    joints = metrics.get("violation_joint_limits", np.zeros_like(distance))
+    ok = (metrics["tank_min"] >= eps - 1e-9) & (distance <= SAFETY_TOLERANCE)
+    ok &= joints <= JOINT_TOLERANCE
     ok &= metrics["qp_faults"] == 0
     candidates = np.where(ok)[0]
-    effort, margin = metrics["effort_mean"][candidates], metrics["distance_min"][candidates]
-    front = [
-        int(i)
-        for i, e, d in zip(candidates, effort, margin, strict=True)
-        if not np.any((effort <= e) & (margin >= d) & ((effort < e) | (margin > d)))
-    ]
-    front.sort(key=lambda i: metrics["effort_mean"][i])
+
+    def front(second: str, sense: float) -> list[dict]:
+        """Pareto front of effort_mean (minimised) vs `second` (sense -1: maximised)."""
+        effort = metrics["effort_mean"][candidates]
+        other = sense * metrics[second][candidates]
+        keep = [
+            int(i)
+            for i, e, o in zip(candidates, effort, other, strict=True)
+            if np.isfinite(e) and np.isfinite(o)
+            and not np.any((effort <= e) & (other <= o) & ((effort < e) | (other < o)))
+        ]  # fmt: skip
+        keep.sort(key=lambda i: metrics["effort_mean"][i])
+        return [{"setting": i, "effort_mean": float(metrics["effort_mean"][i]),
+                 second: float(metrics[second][i]), **{k: float(v[i]) for k, v in varied.items()}}
+                for i in keep]  # fmt: skip
+
+    fronts = {"pareto_effort_vs_distance": front("distance_min", -1.0)}
+    if "completion_time" in metrics:  # with no obstacle the distance front is empty
+        fronts["pareto_effort_vs_completion_time"] = front("completion_time", 1.0)
     return {
         "settings": int(next(iter(metrics.values())).shape[0]),
         "passive_and_safe": int(candidates.size),
+        "safety_tolerance_m": SAFETY_TOLERANCE,
         "best": best,
-        "pareto_effort_vs_distance": [
-            {
-                "setting": i,
-                "effort_mean": float(metrics["effort_mean"][i]),
-                "distance_min": float(metrics["distance_min"][i]),
-                **{k: float(v[i]) for k, v in varied.items()},
-            }
-            for i in front
-        ],
+        **fronts,
     }
 
 

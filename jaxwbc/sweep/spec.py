@@ -44,11 +44,13 @@ _TOP_KEYS = {
 _VARY_KEYS = {"low", "high", "scale", "count", "values"}
 
 DEFAULT_SPEC = """
-# The default sweep: the paper's corridor over the four adaptation gains.
-scenario = "corridor"
+# The default sweep: the four adaptation gains on the shuttle, ten stops with 90 degree
+# turns walked by the goal-directed operator (where the gains matter: on the corridor
+# with the scripted operator the mean effort spanned only 7.7-8.7 N over the settings).
+scenario = "shuttle"
 plant = "kinematic"
 design = "halton"
-settings = 1024
+settings = 512
 randomisations = 1
 seed = 0
 chunk = 256

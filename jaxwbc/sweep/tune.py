@@ -55,7 +55,15 @@ from jaxwbc.errors import ConfigError
 from jaxwbc.sim.plant import DEFAULT_PLANT
 
 _KEYS = {"scenario", "plant", "duration", "tune", "steps", "learning_rate", "optimizer",
-         "randomisations", "held_out", "seed", "weights"}  # fmt: skip
+         "randomisations", "held_out", "seed", "weights", "loss", "population", "start",
+         "evaluation_draws"}  # fmt: skip
+# Where a population's starts are placed (Halton points), unless the spec's [start] says.
+START_RANGES = {
+    "alpha_a": (0.5, 20.0), "alpha_d": (0.5, 40.0), "beta": (0.05, 0.95), "eta": (0.02, 2.0),
+    "inner_radius": (0.3, 0.45), "outer_radius": (0.9, 1.2), "gain_safety": (0.5, 5.0),
+    "gain_inner_cylinder": (1.0, 10.0), "gain_outer_cylinder": (1.0, 10.0),
+    "gain_joint_limits": (1.0, 10.0),
+}  # fmt: skip
 _WEIGHTS = {"effort": 1.0, "tracking": 10.0, "tank": 10.0, "violation": 1e3, "faults": 1.0,
             "tank_margin": 0.5}  # fmt: skip
 TUNABLE = (
@@ -77,6 +85,10 @@ class TuneSpec:
     held_out: int = 8
     seed: int = 0
     weights: tuple[tuple[str, float], ...] = tuple(_WEIGHTS.items())
+    loss: tuple[tuple[str, float], ...] = ()  # extra terms: (Metrics field, weight)
+    population: int = 1  # starts descended at once (1: from the paper defaults)
+    start: tuple[tuple[str, float, float], ...] = ()  # (field, low, high) of the starts
+    evaluation_draws: int = 0  # held-out draws of the final paired evaluation (0: none)
 
     def to_json(self) -> str:
         return json.dumps(dataclasses.asdict(self), sort_keys=True)
@@ -98,6 +110,24 @@ def from_dict(data: dict, source: str = "tuning spec") -> TuneSpec:
     if weights["tank_margin"] <= 0:
         raise ConfigError("weights.tank_margin", weights["tank_margin"], "must be > 0 (J)")
     duration = top.get("duration", TuneSpec.duration)
+    from jaxwbc.sim.metrics import Metrics
+
+    scalar_metrics = [
+        n for n in Metrics._fields if n not in ("joint_speed_peak", "wheel_speed_peak")
+    ]
+    loss_table = top.table("loss", scalar_metrics)
+    loss = tuple(sorted((k, loss_table.number(k, None, ge=0)) for k in loss_table.data))
+    population = top.integer("population", 1, ge=1)
+    start_table = top.table("start", raw)
+    start = []
+    for name in raw:
+        low, high = START_RANGES[name]
+        if name in start_table:
+            bounds = tables.Table(start_table.get(name), f"start.{name}.", {"low", "high"})
+            low, high = bounds.number("low", low), bounds.number("high", high)
+            if not low < high:
+                raise ConfigError(f"start.{name}.high", high, f"must be > low = {low}")
+        start.append((name, low, high))
     return TuneSpec(
         scenario=top.string("scenario", TuneSpec.scenario),
         plant=top.choice("plant", DEFAULT_PLANT, PLANTS),
@@ -110,6 +140,10 @@ def from_dict(data: dict, source: str = "tuning spec") -> TuneSpec:
         held_out=top.integer("held_out", TuneSpec.held_out, ge=1),
         seed=top.integer("seed", TuneSpec.seed, ge=0),
         weights=tuple(sorted(weights.items())),
+        loss=loss,
+        population=population,
+        start=tuple(start),
+        evaluation_draws=top.integer("evaluation_draws", 0, ge=0),
     )
 
 
@@ -138,6 +172,26 @@ def to_unconstrained(spec: TuneSpec, params) -> np.ndarray:
         else:
             z.append(_softplus_inverse(max(value, 1e-6)))
     return np.asarray(z)
+
+
+def population_starts(spec: TuneSpec, params) -> np.ndarray:
+    """(population, tuned) starting z: the paper defaults for a population of 1, else
+    scrambled Halton points over the `start` ranges (each start a valid setting)."""
+    if spec.population == 1:
+        return to_unconstrained(spec, params)[None, :]
+    from jaxwbc.sweep.spec import halton
+
+    unit = halton(spec.population, len(spec.tune), spec.seed)
+    starts = []
+    for row in unit:
+        values = {
+            name: low + u * (high - low)
+            for (name, low, high), u in zip(spec.start, row, strict=True)
+        }
+        if "inner_radius" in values and "outer_radius" in values:
+            values["outer_radius"] = max(values["outer_radius"], values["inner_radius"] + 0.05)
+        starts.append(to_unconstrained(spec, params.replace(**values)))
+    return np.stack(starts)
 
 
 def from_unconstrained(spec: TuneSpec, z, params):
@@ -191,6 +245,11 @@ def make_loss(spec: TuneSpec):
         loss = (w["effort"] * metrics.effort_mean + w["tracking"] * metrics.tracking_error_rms
                 + w["tank"] * depletion + w["violation"] * violation
                 + w["faults"] * metrics.qp_faults.astype(depletion.dtype))  # fmt: skip
+        for name, weight in spec.loss:
+            value = getattr(metrics, name).astype(depletion.dtype)
+            # not finished (inf) counts as the whole run; a never-entered stop as 0
+            value = jnp.where(jnp.isfinite(value), value, scenario.duration)
+            loss = loss + weight * value
         return loss, metrics
 
     def loss(z, keys):
@@ -233,12 +292,13 @@ def _compiled(spec: TuneSpec):
     loss_fn, base, _, _ = make_loss(spec)
     optimizer = _optimizer(spec)
 
-    @jax.jit
-    def update(z, opt_state, keys):
+    def one(z, opt_state, keys):
         (value, _), grad = jax.value_and_grad(loss_fn, has_aux=True)(z, keys)
         updates, opt_state = optimizer.update(grad, opt_state, z)
         return z + updates, opt_state, value
 
+    # every start of the population takes its own step on the same draws
+    update = jax.jit(jax.vmap(one, in_axes=(0, 0, None)))
     return loss_fn, base, update, optimizer
 
 
@@ -260,8 +320,8 @@ def tune(
     out.mkdir(parents=True, exist_ok=True)
     provenance.record(out, "tune", spec_text=spec.to_json(), devices=len(jax.devices()))
     loss_fn, base, update, optimizer = _compiled(spec)
-    z = jnp.asarray(to_unconstrained(spec, base))
-    opt_state = optimizer.init(z)
+    z = jnp.asarray(population_starts(spec, base))
+    opt_state = jax.vmap(optimizer.init)(z)
     step, history = 0, []
     checkpoint = out / "checkpoint.npz"
     if checkpoint.exists():
@@ -281,16 +341,32 @@ def tune(
     while step < spec.steps:
         z, opt_state, value = update(z, opt_state, _keys(spec, 0, step, spec.randomisations))
         step += 1
-        history.append(float(value))
+        history.append(np.asarray(value, np.float64).tolist())
         _save_checkpoint(checkpoint, spec, z, opt_state, step, history)
         bar.update(1)
-        bar.set_postfix(loss=f"{float(value):.4g}")
+        bar.set_postfix(loss=f"{float(np.min(value)):.4g}")
     bar.close()
 
-    tuned = from_unconstrained(spec, z, base).validate()
+    final = np.asarray(history[-1]) if history else np.zeros(len(z))
+    best = int(np.argmin(final))
+    tuned = from_unconstrained(spec, z[best], base).validate()
     params_file.write(out / "tuned_params.json", tuned)
-    report = {"loss": history, "tuned": {n: float(tuned.get(n)) for n in spec.tune}}
+    curve = [float(np.min(losses)) for losses in history]
+    report = {"loss": curve, "tuned": {n: float(tuned.get(n)) for n in spec.tune}}
+    if spec.population > 1:
+        optima = [from_unconstrained(spec, z[i], base) for i in range(len(z))]
+        report["population"] = {
+            "starts": spec.population,
+            "best_start": best,
+            "final_loss": {"min": float(final.min()), "median": float(np.median(final)),
+                           "max": float(final.max())},
+            "optima": {n: {"min": float(min(o.get(n) for o in optima)),
+                           "median": float(np.median([float(o.get(n)) for o in optima])),
+                           "max": float(max(o.get(n) for o in optima))} for n in spec.tune},
+        }  # fmt: skip
     report["held_out"] = _held_out(spec, loss_fn, base, tuned, best_sweep)
+    if spec.evaluation_draws:
+        report["evaluation"] = _evaluation(spec, out, base, tuned, best_sweep)
     files.atomic_write(out / "report.json", json.dumps(report, indent=1))
     _plot_loss(out / "loss.png", history)
     return report
@@ -340,6 +416,29 @@ def _held_out(spec: TuneSpec, loss_fn, base, tuned, best_sweep) -> dict:
     return result
 
 
+def _evaluation(spec: TuneSpec, out: Path, base, tuned, best_sweep) -> dict:
+    """`jaxwbc evaluate` of fixed, paper defaults, best sweep and tuned on held-out draws."""
+    import jax.numpy as jnp
+
+    from jaxwbc.evaluate import run as evaluate_lib
+
+    named = {"fixed": base.replace(alpha_a=0.0, alpha_d=0.0).validate(), "paper_defaults": base}
+    if best_sweep is not None:
+        dtype = base.admittance.alpha_a.dtype
+        named["best_sweep"] = base.replace(
+            **{k: jnp.asarray(v, dtype) for k, v in best_sweep.items()}
+        ).validate()
+    named["tuned"] = tuned
+    evaluation = {
+        "preset": "default", "plant": spec.plant, "draws": spec.evaluation_draws,
+        "seed": spec.seed + 1_000_003,  # never the training draws' stream
+        "resamples": 2000,
+        "scenarios": [{"name": spec.scenario, "operator": None, "duration": spec.duration}],
+    }  # fmt: skip
+    report = evaluate_lib.evaluate_controllers(evaluation, out / "evaluation", named)
+    return next(iter(report.values()))
+
+
 def _plot_loss(path: Path, history) -> None:
     import matplotlib
 
@@ -347,7 +446,8 @@ def _plot_loss(path: Path, history) -> None:
     import matplotlib.pyplot as plt
 
     fig, ax = plt.subplots(figsize=(6, 3.5), constrained_layout=True)
-    ax.plot(np.arange(1, len(history) + 1), history)
+    losses = np.asarray(history, np.float64).reshape(len(history), -1)
+    ax.plot(np.arange(1, len(history) + 1), losses, lw=0.8, alpha=0.6)
     ax.set_xlabel("optimiser step")
     ax.set_ylabel("training loss")
     fig.savefig(path, dpi=100)

@@ -1,0 +1,282 @@
+"""Paired evaluation of controllers over operator draws: does the variable admittance help?
+
+For every scenario of the spec, `draws` operators are drawn (the scenario's `[randomise]`
+ranges; the same keys for every controller: common random numbers) and each controller
+runs on each of them. The controllers are `fixed` (the preset with alpha_a = alpha_d = 0:
+M = M_f, D = D_f throughout), `variable` (the preset itself) and one per parameter file
+(named after the file). Outputs in the directory:
+
+    pairs.csv     one row per scenario x draw x controller: every metric
+    report.json   {scenario: {metric: {"mean": {controller: value}, "ratio": {"point",
+                  "ci_low", "ci_high"}, "ratios": {controller: {...}}, "n"}}}: the ratio is
+                  variable mean / fixed mean over the paired draws (`bootstrap`), and
+                  "ratios" has one entry per controller other than fixed
+    report.md     the same as a table
+    figures/      the force distribution over time per controller (the paper's Fig.
+                  effort_confront) and, for an impulse scenario, the speed traces
+    run.json      provenance
+
+Spec (TOML; every key optional):
+
+    preset = "default"          # or "paper": Params.paper() (W = I, arm-only row, vector law)
+    plant = "kinematic"         # or "mjx"
+    draws = 100
+    seed = 0
+    resamples = 2000            # bootstrap resamples
+    [[scenarios]]
+    name = "corridor"           # built-in name or scenario file
+    operator = "goal_directed"  # optional: override the scenario's operator model
+    duration = 30.0             # optional: override its duration (s)
+"""
+
+from __future__ import annotations
+
+import csv
+import io
+import json
+import time
+from pathlib import Path
+
+import numpy as np
+
+from jaxwbc import files, params_file, provenance, tables
+from jaxwbc.errors import ConfigError
+from jaxwbc.evaluate.bootstrap import paired_ratio
+
+PRESETS = ("default", "paper")
+DEFAULT_SPEC = """
+# The default evaluation: corridor and shuttle with the goal-directed operator, and the
+# impulse test, on the kinematic plant.
+preset = "default"
+plant = "kinematic"
+draws = 100
+seed = 0
+[[scenarios]]
+name = "corridor"
+operator = "goal_directed"
+duration = 30.0
+[[scenarios]]
+name = "shuttle"
+[[scenarios]]
+name = "impulse"
+"""
+_TOP_KEYS = {"preset", "plant", "draws", "seed", "resamples", "scenarios"}
+_SCENARIO_KEYS = {"name", "operator", "duration"}
+
+
+def load_spec(path: str | Path | None) -> dict:
+    """The validated spec (a dict) from a file, or the default one."""
+    from jaxwbc.sim import operator as operator_lib
+    from jaxwbc.sim.plant import PLANTS
+
+    source = "default evaluation spec" if path is None else str(path)
+    text = DEFAULT_SPEC if path is None else files.read_text(path, "evaluation spec")
+    data = files.parse_toml(text, source)
+    tables.require_kind(data, "scenarios", source)
+    top = tables.Table(data, allowed=_TOP_KEYS)
+    raw = top.get("scenarios", [])
+    if not isinstance(raw, list) or not raw:
+        raise ConfigError("scenarios", raw, "at least one [[scenarios]] table")
+    scenarios = []
+    for i, item in enumerate(raw):
+        table = tables.Table(item, f"scenarios[{i}].", _SCENARIO_KEYS)
+        if "name" not in table:
+            raise ConfigError(f"scenarios[{i}].name", None, "required: a built-in name or a file")
+        scenarios.append({
+            "name": table.string("name", None),
+            "operator": table.choice("operator", None, (None, *operator_lib.MODELS)),
+            "duration": table.optional_number("duration", gt=0),
+        })  # fmt: skip
+    return {
+        "preset": top.choice("preset", "default", PRESETS),
+        "plant": top.choice("plant", "kinematic", PLANTS),
+        "draws": top.integer("draws", 100, ge=2),
+        "seed": top.integer("seed", 0, ge=0),
+        "resamples": top.integer("resamples", 2000, ge=100),
+        "scenarios": scenarios,
+    }
+
+
+def controllers(preset: str, params_files=(), dtype=None) -> dict:
+    """{name: Params}: fixed, variable, and one per parameter file (validated)."""
+    from jaxwbc.control.controller import Params
+
+    base = Params.paper(dtype) if preset == "paper" else Params.default(dtype)
+    found = {"fixed": base.replace(alpha_a=0.0, alpha_d=0.0).validate(), "variable": base}
+    for path in params_files:
+        name = Path(path).stem
+        if name in found:
+            raise ConfigError("--params", str(path), f"a file name other than {sorted(found)}")
+        found[name] = params_file.read(path, dtype)
+    return found
+
+
+def _scenario(entry: dict):
+    from jaxwbc.sim import scenario as scenario_lib
+
+    scenario = scenario_lib.load(entry["name"])
+    if entry["operator"] is not None:
+        scenario = scenario.replace(operator_model=entry["operator"])
+    if entry["duration"] is not None:
+        scenario = scenario.replace(duration=entry["duration"])
+    return scenario
+
+
+def simulate(scenario, plant, named_params: dict, keys, devices=None):
+    """(Metrics, hand-force log, far-end speed log) with leading axes (controller, draw)."""
+    import jax
+    import jax.numpy as jnp
+
+    from jaxwbc.sim.batch import batched
+    from jaxwbc.sim.loop import rollout
+
+    names = list(named_params)
+    stacked = jax.tree.map(lambda *leaves: jnp.stack(leaves), *named_params.values())
+    c, d = len(names), keys.shape[0]
+    params = jax.tree.map(lambda x: jnp.repeat(x, d, axis=0), stacked)
+    draws = jnp.tile(keys, c)
+    devices = jax.devices() if devices is None else devices
+    total = c * d
+    padded = -(-total // len(devices)) * len(devices)
+    index = np.minimum(np.arange(padded), total - 1)
+    params = jax.tree.map(lambda x: x[index], params)
+    draws = draws[index]
+
+    def one(p, key):
+        metrics, log = rollout(scenario, p, plant, key)
+        speed = jnp.linalg.norm(jnp.diff(log.p_end, axis=0), axis=1) / (
+            scenario.dt * scenario.log_every
+        )
+        return metrics, jnp.linalg.norm(log.hand_force, axis=1), speed
+
+    metrics, force, speed = jax.device_get(batched(one, devices)(params, draws))
+    shape = lambda x: np.asarray(x)[:total].reshape(c, d, *np.shape(x)[1:])  # noqa: E731
+    return jax.tree.map(shape, metrics), shape(force), shape(speed)
+
+
+def scalar_columns(metrics) -> dict[str, np.ndarray]:
+    """{metric: (controllers, draws)} of the scalar metrics."""
+    return {name: np.asarray(value, np.float64) for name, value in metrics._asdict().items()
+            if np.ndim(value) == 2}  # fmt: skip
+
+
+def evaluate(spec: dict, out: str | Path, params_files=(), progress: bool = True) -> dict:
+    """Run the evaluation `spec` into `out`; return the report (module docstring)."""
+    named = controllers(spec["preset"], params_files)
+    return evaluate_controllers(spec, out, named, progress=progress)
+
+
+def evaluate_controllers(spec: dict, out: str | Path, named: dict, *, progress=True) -> dict:
+    """`evaluate` with the controllers given ({name: Params}, one of them "fixed", the
+    baseline of every ratio; "ratio" is the "variable" one's when there is one)."""
+    import jax
+
+    from jaxwbc.sim.plant import make_plant
+
+    if "fixed" not in named:
+        raise ConfigError("controllers", sorted(named), "must include 'fixed', the baseline")
+    out = Path(out)
+    out.mkdir(parents=True, exist_ok=True)
+    scenarios = [_scenario(entry) for entry in spec["scenarios"]]  # errors before compiling
+    provenance.record(out, "evaluate", spec_text=json.dumps(spec, sort_keys=True),
+                      controllers=list(named), devices=len(jax.devices()))  # fmt: skip
+    plant = make_plant(spec["plant"])
+    root = jax.random.key(spec["seed"])
+    report, rows, traces = {}, [], {}
+    for s, scenario in enumerate(scenarios):
+        began = time.perf_counter()
+        keys = jax.random.split(jax.random.fold_in(root, s), spec["draws"])
+        metrics, force, speed = simulate(scenario, plant, named, keys)
+        columns = scalar_columns(metrics)
+        report[scenario.name] = _scenario_report(columns, list(named), spec)
+        for c, name in enumerate(named):
+            for d in range(spec["draws"]):
+                rows.append({"scenario": scenario.name, "draw": d, "controller": name,
+                             **{m: float(v[c, d]) for m, v in columns.items()}})  # fmt: skip
+        traces[scenario.name] = (scenario, force, speed)
+        if progress:
+            e = report[scenario.name]["effort_impulse"]["ratio"]
+            print(f"{scenario.name}: {spec['draws']} draws x {len(named)} controllers in "
+                  f"{time.perf_counter() - began:.0f} s; effort impulse vs fixed "
+                  f"{e['point']:.3f} [{e['ci_low']:.3f}, {e['ci_high']:.3f}]")  # fmt: skip
+    _write_pairs(out / "pairs.csv", rows)
+    files.atomic_write(out / "report.json", json.dumps(report, indent=1, default=_number))
+    files.atomic_write(out / "report.md", markdown(report, spec))
+    from jaxwbc.evaluate import plots
+
+    plots.write_all(out / "figures", traces, list(named))
+    return report
+
+
+def _scenario_report(columns: dict, names: list[str], spec: dict) -> dict:
+    fixed = names.index("fixed")
+    headline = "variable" if "variable" in names else next(n for n in names if n != "fixed")
+    result = {}
+    for metric, values in columns.items():
+        ratios = {}
+        for c, name in enumerate(names):
+            if name == "fixed":
+                continue
+            ratio = paired_ratio(values[c], values[fixed], resamples=spec["resamples"],
+                                 seed=spec["seed"])  # fmt: skip
+            ratios[name] = ratio._asdict()
+        finite = np.isfinite(values)
+        result[metric] = {
+            "mean": {
+                name: float(np.mean(values[c][finite[c]])) if finite[c].any() else None
+                for c, name in enumerate(names)
+            },
+            "ratio": {k: v for k, v in ratios[headline].items() if k != "n"},
+            "ratios": ratios,
+            "n": ratios[headline]["n"],
+        }
+    return result
+
+
+def _number(value):
+    return float(value)
+
+
+def _write_pairs(path: Path, rows: list[dict]) -> None:
+    text = io.StringIO()
+    writer = csv.DictWriter(text, fieldnames=list(rows[0]), lineterminator="\n")
+    writer.writeheader()
+    for row in rows:
+        writer.writerow({k: repr(v) if isinstance(v, float) else v for k, v in row.items()})
+    files.atomic_write(path, text.getvalue())
+
+
+REPORTED = (
+    "effort_impulse", "effort_mean", "effort_sq_impulse", "effort_p95", "effort_max",
+    "braking_impulse", "positive_work", "time_above_15", "time_above_20", "completion_time",
+    "overshoot_max", "settling_time_mean", "jerk_rms", "peak_speed", "stopping_time",
+    "stopping_distance", "tank_min", "distance_min", "qp_faults",
+)  # fmt: skip
+
+
+def markdown(report: dict, spec: dict) -> str:
+    """The report as Markdown tables, one per scenario."""
+    lines = [f"Preset `{spec['preset']}`, {spec['plant']} plant, {spec['draws']} operator "
+             f"draws per scenario (the same draws for every controller); ratio = mean / fixed "
+             f"mean with a paired bootstrap 95% CI.", ""]  # fmt: skip
+    for scenario, metrics in report.items():
+        names = list(next(iter(metrics.values()))["mean"])
+        headline = "variable" if "variable" in names else next(n for n in names if n != "fixed")
+        lines += [f"### {scenario}", "",
+                  "| metric | " + " | ".join(names) + f" | {headline} / fixed [95% CI] | n |",
+                  "|---|" + "---:|" * (len(names) + 2)]  # fmt: skip
+        for metric in REPORTED:
+            if metric not in metrics:
+                continue
+            entry = metrics[metric]
+            means = " | ".join(_cell(entry["mean"][n]) for n in names)
+            r = entry["ratio"]
+            ratio = (f"{r['point']:.3f} [{r['ci_low']:.3f}, {r['ci_high']:.3f}]"
+                     if np.isfinite(r["point"]) else "n/a")  # fmt: skip
+            lines.append(f"| {metric} | {means} | {ratio} | {entry['n']} |")
+        lines.append("")
+    return "\n".join(lines)
+
+
+def _cell(value) -> str:
+    return "n/a" if value is None or not np.isfinite(value) else f"{value:.4g}"
