@@ -1,9 +1,9 @@
 """Sweep throughput on Ray against the local run, and Ray's overhead per chunk.
 
 Settings x simulated seconds per wall second of one sweep (the straight carry over
-alpha_a and eta, kinematic plant), measured warm (each configuration first runs the same
-sweep once, so every process has compiled its chunk function; the measured run is a
-second sweep into a fresh directory):
+alpha_a and eta, kinematic plant: `jaxwbc.testing.small_sweep_spec`), measured warm
+(each configuration first runs the same sweep once, so every process has compiled its
+chunk function; the measured run is a second sweep into a fresh directory):
 
 - local, 1 XLA device and 2 XLA devices (`jaxwbc.sweep.run` in one process);
 - Ray, a local cluster with 1 and with 2 single-core workers (`ray="auto"`,
@@ -25,22 +25,6 @@ import sys
 import tempfile
 import time
 from pathlib import Path
-
-SPEC = """
-scenario = "straight"
-plant = "kinematic"
-duration = {duration}
-settings = {settings}
-chunk = {chunk}
-seed = 0
-[vary.alpha_a]
-low = 0.0
-high = 20.0
-[vary.eta]
-low = 0.05
-high = 2.0
-scale = "log"
-"""
 
 
 def child(mode: str, count: int, text: str) -> dict:
@@ -75,7 +59,10 @@ def main() -> int:
     parser.add_argument("--duration", type=float, default=4.0)
     parser.add_argument("--child", nargs=2, metavar=("MODE", "COUNT"), help=argparse.SUPPRESS)
     args = parser.parse_args()
-    text = SPEC.format(duration=args.duration, settings=args.settings, chunk=args.chunk)
+    from jaxwbc.testing import small_sweep_spec
+
+    text = small_sweep_spec(duration=args.duration, settings=args.settings, chunk=args.chunk,
+                            fixed=False)  # fmt: skip
     if args.child:
         print(json.dumps(child(args.child[0], int(args.child[1]), text)))
         return 0

@@ -1,4 +1,5 @@
-"""QP instance generators shared by the tests and `benchmarks/qp.py`.
+"""Fixtures shared by the tests and the benchmarks: QP instance generators (for
+`benchmarks/qp.py`) and a small sweep spec (`small_sweep_spec`).
 
 Pure numpy, deterministic from a seed. Two families:
 
@@ -29,8 +30,21 @@ __all__ = [
     "PlantedQPs",
     "controller_qps",
     "planted_qps",
+    "small_sweep_spec",
     "stacked_form",
 ]
+
+
+def small_sweep_spec(*, duration: float, settings: int, chunk: int, fixed: bool = True) -> str:
+    """A sweep spec over alpha_a and eta on the straight carry, small enough for a test."""
+    text = (
+        f'scenario = "straight"\nduration = {duration}\nsettings = {settings}\n'
+        f"chunk = {chunk}\nseed = 3\n"
+        "[vary.alpha_a]\nlow = 0.0\nhigh = 20.0\n"
+        '[vary.eta]\nlow = 0.05\nhigh = 2.0\nscale = "log"\n'
+    )
+    return text + ("[fixed]\ntank_energy_init = 2.0\n" if fixed else "")
+
 
 PLANTED_KINDS = ("generic", "weak", "parallel", "inf", "equality", "dense")
 CONTROLLER_KINDS = ("nominal", "slack", "tank", "masked")

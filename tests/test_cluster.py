@@ -16,26 +16,14 @@ from pathlib import Path
 import numpy as np
 import pytest
 
+from jaxwbc import testing
 from jaxwbc.sweep import claims as claims_lib
 from jaxwbc.sweep import run as run_lib
 from jaxwbc.sweep import spec as spec_lib
 
-SPEC = """
-scenario = "straight"
-duration = {duration}
-settings = 12
-chunk = 2
-seed = 3
-[vary.alpha_a]
-low = 0.0
-high = 20.0
-[vary.eta]
-low = 0.05
-high = 2.0
-scale = "log"
-[fixed]
-tank_energy_init = 2.0
-"""
+
+def spec_text(duration: float) -> str:
+    return testing.small_sweep_spec(duration=duration, settings=12, chunk=2)
 
 
 def read_table(path: Path) -> np.ndarray:
@@ -57,7 +45,7 @@ def assert_same_table(a: Path, b: Path) -> None:
 
 @pytest.fixture(scope="module")
 def local_run(tmp_path_factory):
-    spec = spec_lib.loads(SPEC.format(duration=0.6))
+    spec = spec_lib.loads(spec_text(0.6))
     out = tmp_path_factory.mktemp("local")
     return spec, run_lib.run(spec, out, progress=False)
 
@@ -100,7 +88,7 @@ def test_a_claim_of_an_exited_process_on_this_host_is_taken_over_at_once(tmp_pat
 def test_two_drivers_on_one_directory_compute_each_chunk_once(local_run, tmp_path):
     spec, expected = local_run
     spec_file = tmp_path / "spec.toml"
-    spec_file.write_text(SPEC.format(duration=0.6))
+    spec_file.write_text(spec_text(0.6))
     command = [sys.executable, "-m", "jaxwbc.cli", "--devices", "1", "sweep", str(spec_file),
                "--out", str(tmp_path / "out"), "--resume", "--no-progress"]  # fmt: skip
     drivers = [subprocess.Popen(command, stdout=subprocess.PIPE, stderr=subprocess.PIPE,
@@ -145,7 +133,7 @@ def test_a_worker_killed_mid_task_loses_no_setting(ray_cluster, tmp_path):
     import psutil
 
     # A duration the workers have not compiled yet: the first tasks spend ~10 s compiling.
-    spec = spec_lib.loads(SPEC.format(duration=0.8))
+    spec = spec_lib.loads(spec_text(0.8))
     reference = run_lib.run(spec, tmp_path / "local", progress=False)
     result, errors = {}, []
 

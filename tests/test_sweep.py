@@ -13,26 +13,11 @@ from pathlib import Path
 import numpy as np
 import pytest
 
-from jaxwbc import ConfigError
+from jaxwbc import ConfigError, testing
 from jaxwbc.sweep import run as run_lib
 from jaxwbc.sweep import spec as spec_lib
 
-TINY = """
-scenario = "straight"
-duration = 0.6
-settings = 12
-chunk = 4
-seed = 3
-[vary.alpha_a]
-low = 0.0
-high = 20.0
-[vary.eta]
-low = 0.05
-high = 2.0
-scale = "log"
-[fixed]
-tank_energy_init = 2.0
-"""
+TINY = testing.small_sweep_spec(duration=0.6, settings=12, chunk=4)
 
 
 @pytest.mark.parametrize(

@@ -13,7 +13,9 @@ M = M_f, D = D_f throughout), `variable` (the preset itself) and one per paramet
                   "ratios" has one entry per controller other than fixed
     report.md     the same as a table
     figures/      the force distribution over time per controller (the paper's Fig.
-                  effort_confront) and, for an impulse scenario, the speed traces
+                  effort_confront), for an impulse scenario the speed traces, and the
+                  benefit against segment duration (`segments`)
+    segments.json the effort-impulse ratio of one straight segment per length
     run.json      provenance
 
 Spec (TOML; every key optional):
@@ -23,6 +25,7 @@ Spec (TOML; every key optional):
     draws = 100
     seed = 0
     resamples = 2000            # bootstrap resamples
+    segment_lengths = [0.125, 0.25, 0.5, 1, 2, 4]   # m; [] for none (a file's default)
     [[scenarios]]
     name = "corridor"           # built-in name or scenario file
     operator = "goal_directed"  # optional: override the scenario's operator model
@@ -60,7 +63,8 @@ name = "shuttle"
 [[scenarios]]
 name = "impulse"
 """
-_TOP_KEYS = {"preset", "plant", "draws", "seed", "resamples", "scenarios"}
+DEFAULT_SEGMENTS = (0.125, 0.25, 0.5, 1.0, 2.0, 4.0)  # m: the benefit-vs-duration figure
+_TOP_KEYS = {"preset", "plant", "draws", "seed", "resamples", "scenarios", "segment_lengths"}
 _SCENARIO_KEYS = {"name", "operator", "duration"}
 
 
@@ -94,7 +98,17 @@ def load_spec(path: str | Path | None) -> dict:
         "seed": top.integer("seed", 0, ge=0),
         "resamples": top.integer("resamples", 2000, ge=100),
         "scenarios": scenarios,
+        "segment_lengths": _lengths(top, path is None),
     }
+
+
+def _lengths(top, default: bool) -> list[float]:
+    raw = top.get("segment_lengths", list(DEFAULT_SEGMENTS) if default else [])
+    if not isinstance(raw, list):
+        raise ConfigError("segment_lengths", raw, "a list of lengths in metres (or [])")
+    return [tables.Table({"length": v}, f"segment_lengths[{i}].").number("length", None, gt=0,
+                                                                           le=6.0)
+            for i, v in enumerate(raw)]  # fmt: skip
 
 
 def controllers(preset: str, params_files=(), dtype=None) -> dict:
@@ -205,6 +219,19 @@ def evaluate_controllers(spec: dict, out: str | Path, named: dict, *, progress=T
     from jaxwbc.evaluate import plots
 
     plots.write_all(out / "figures", traces, list(named))
+    if spec.get("segment_lengths") and "variable" in named:
+        from jaxwbc.evaluate import segments
+
+        began = time.perf_counter()
+        result = segments.benefit_vs_segment(
+            named, spec["segment_lengths"], spec["draws"], spec["seed"], spec["plant"]
+        )
+        files.atomic_write(out / "segments.json", json.dumps(result, indent=1))
+        segments.plot(result, out / "figures" / "benefit_vs_segment.png")
+        if progress:
+            print(f"benefit vs segment duration: {len(result['lengths'])} lengths in "
+                  f"{time.perf_counter() - began:.0f} s; ratios "
+                  + ", ".join(f"{r:.3f}" for r in result["ratio"]))  # fmt: skip
     return report
 
 
