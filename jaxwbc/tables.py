@@ -37,7 +37,12 @@ def require_kind(data: Mapping, key: str, source: str) -> None:
     if found is not None and found != key:
         kind, command = SPEC_KINDS[found]
         wanted = SPEC_KINDS[key][0]
-        raise ConfigError(source, f"a {kind}", f"expected a {wanted}; run it with {command}")
+        article = lambda noun: "an" if noun[0] in "aeiou" else "a"  # noqa: E731
+        raise ConfigError(
+            source,
+            f"{article(kind)} {kind}",
+            f"expected {article(wanted)} {wanted}; run it with {command}",
+        )
 
 
 class Table:
