@@ -16,7 +16,6 @@ traceback.
 from __future__ import annotations
 
 import argparse
-import os
 import sys
 
 from jaxwbc import __version__, runtime
@@ -99,13 +98,6 @@ def build_parser() -> argparse.ArgumentParser:
     return parser
 
 
-def available_cores() -> int:
-    """Cores this process may run on (what a scheduler or `taskset` granted)."""
-    if hasattr(os, "sched_getaffinity"):
-        return len(os.sched_getaffinity(0))
-    return os.cpu_count() or 1
-
-
 def main(argv: list[str] | None = None) -> int:
     parser = build_parser()
     args = parser.parse_args(argv)
@@ -116,7 +108,7 @@ def main(argv: list[str] | None = None) -> int:
         parser.error(f"--devices={args.devices}: must be >= 1")
     devices = args.devices
     if devices is None and args.command == "sweep":
-        devices = available_cores()  # one XLA CPU device per core: the batch uses them all
+        devices = runtime.available_cores()  # one XLA CPU device per core: the batch uses them all
     runtime.configure(host_device_count=devices)
     try:
         return args.handler(args)

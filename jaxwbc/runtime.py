@@ -55,6 +55,13 @@ def xla_flags(existing: str = "", host_device_count: int | None = None) -> str:
     return " ".join(flags)
 
 
+def available_cores() -> int:
+    """Cores this process may run on (what a scheduler or `taskset` granted)."""
+    if hasattr(os, "sched_getaffinity"):
+        return len(os.sched_getaffinity(0))
+    return os.cpu_count() or 1
+
+
 def _jax_backend_started() -> bool:
     xla_bridge = sys.modules.get("jax._src.xla_bridge")
     return bool(xla_bridge is not None and getattr(xla_bridge, "_backends", None))

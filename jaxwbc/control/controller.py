@@ -151,6 +151,13 @@ class Params:
         paper = {"qdot_weight": np.ones(N_QDOT), "safety_arm_only": True, "adaptation": "vector"}
         return cls.default(dtype, **{**paper, **overrides})
 
+    def fixed_admittance(self) -> Params:
+        """These parameters with the adaptation off (alpha_a = alpha_d = 0): M = M_f and
+        D = D_f throughout, the paper's comparison."""
+        dtype = self.admittance.alpha_a.dtype
+        zero = jnp.zeros((), dtype)
+        return self.replace(alpha_a=zero, alpha_d=zero).validate()
+
     def get(self, name: str):
         """The leaf (or flag) of a flat or dotted name."""
         group_name, field = self.resolve(name)

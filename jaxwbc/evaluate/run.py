@@ -116,7 +116,7 @@ def controllers(preset: str, params_files=(), dtype=None) -> dict:
     from jaxwbc.control.controller import Params
 
     base = Params.paper(dtype) if preset == "paper" else Params.default(dtype)
-    found = {"fixed": base.replace(alpha_a=0.0, alpha_d=0.0).validate(), "variable": base}
+    found = {"fixed": base.fixed_admittance(), "variable": base}
     for path in params_files:
         name = Path(path).stem
         if name in found:

@@ -60,7 +60,7 @@ def run(args: argparse.Namespace) -> int:
     robot = jaxwbc.Robot.mir100_ur10e()
     plant = make_plant(args.plant, robot)
     params = jaxwbc.Params.default()
-    fixed = params.replace(alpha_a=jnp.asarray(0.0), alpha_d=jnp.asarray(0.0))
+    fixed = params.fixed_admittance()
     batch = jax.tree.map(lambda a, b: jnp.stack([a, b]), params, fixed)
     key = None if args.seed is None else jax.random.key(args.seed)
 

@@ -52,16 +52,12 @@ def connect(address: str):
             "ignore", message=r"os\.fork\(\) was called", category=RuntimeWarning
         )
         if address == "local":
-            ray.init(num_cpus=_local_cpus(), **options)
+            ray.init(num_cpus=runtime.available_cores(), **options)
         elif address == "auto":
             ray.init(address=os.environ.get("RAY_ADDRESS") or "auto", **options)
         else:
             ray.init(address=address, **options)
     return ray
-
-
-def _local_cpus() -> int:
-    return len(os.sched_getaffinity(0)) if hasattr(os, "sched_getaffinity") else os.cpu_count()
 
 
 def _chunk_task(spec, index: int, x64: bool):

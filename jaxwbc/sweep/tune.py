@@ -316,7 +316,7 @@ def tune(
     from tqdm import tqdm
 
     out = Path(out)
-    best_sweep = None if sweep is None else best_sweep_setting(sweep)
+    best_sweep = None if sweep is None else best_sweep_params(sweep)
     out.mkdir(parents=True, exist_ok=True)
     provenance.record(out, "tune", spec_text=spec.to_json(), devices=len(jax.devices()))
     loss_fn, base, update, optimizer = _compiled(spec)
@@ -372,8 +372,8 @@ def tune(
     return report
 
 
-def best_sweep_setting(sweep: str | Path) -> dict[str, float]:
-    """The varied fields of a finished sweep's best `effort_mean` setting.
+def best_sweep_params(sweep: str | Path):
+    """The paper defaults with a finished sweep's best `effort_mean` setting (validated).
 
     Read before the first optimiser step, so a wrong `--sweep DIR` fails at once.
     """
@@ -388,9 +388,7 @@ def best_sweep_setting(sweep: str | Path) -> dict[str, float]:
             "--sweep", str(sweep), "a sweep summary with a best effort_mean"
         ) from None
     fields = {k: v for k, v in best.items() if k not in ("setting", "value")}
-    for name, value in fields.items():
-        Params.resolve(name, value)
-    return fields
+    return Params.default(**fields)
 
 
 def _held_out(spec: TuneSpec, loss_fn, base, tuned, best_sweep) -> dict:
@@ -400,10 +398,7 @@ def _held_out(spec: TuneSpec, loss_fn, base, tuned, best_sweep) -> dict:
 
     candidates = {"paper_defaults": base, "tuned": tuned}
     if best_sweep is not None:
-        dtype = base.admittance.alpha_a.dtype
-        candidates["best_sweep"] = base.replace(
-            **{k: jnp.asarray(v, dtype) for k, v in best_sweep.items()}
-        ).validate()
+        candidates["best_sweep"] = best_sweep
     keys = _keys(spec, 1, 0, spec.held_out)
     evaluate = jax.jit(lambda z: loss_fn(z, keys))
     result = {}
@@ -418,16 +413,12 @@ def _held_out(spec: TuneSpec, loss_fn, base, tuned, best_sweep) -> dict:
 
 def _evaluation(spec: TuneSpec, out: Path, base, tuned, best_sweep) -> dict:
     """`jaxwbc evaluate` of fixed, paper defaults, best sweep and tuned on held-out draws."""
-    import jax.numpy as jnp
 
     from jaxwbc.evaluate import run as evaluate_lib
 
-    named = {"fixed": base.replace(alpha_a=0.0, alpha_d=0.0).validate(), "paper_defaults": base}
+    named = {"fixed": base.fixed_admittance(), "paper_defaults": base}
     if best_sweep is not None:
-        dtype = base.admittance.alpha_a.dtype
-        named["best_sweep"] = base.replace(
-            **{k: jnp.asarray(v, dtype) for k, v in best_sweep.items()}
-        ).validate()
+        named["best_sweep"] = best_sweep
     named["tuned"] = tuned
     evaluation = {
         "preset": "default", "plant": spec.plant, "draws": spec.evaluation_draws,
