@@ -19,6 +19,7 @@ import argparse
 import sys
 
 from jaxwbc import __version__, runtime
+from jaxwbc.deploy import command as deploy_command
 from jaxwbc.errors import UserError
 from jaxwbc.evaluate import command as evaluate_command
 from jaxwbc.export import command as export_command
@@ -95,6 +96,7 @@ def build_parser() -> argparse.ArgumentParser:
     sweep_command.add_parser(add_command)
     sweep_command.add_tune_parser(add_command)
     export_command.add_parser(add_command)
+    deploy_command.add_parsers(add_command)
     return parser
 
 

@@ -123,3 +123,20 @@ def create_exclusive(path: str | Path, data: bytes | str) -> bool:
     finally:
         os.close(fd)
     return True
+
+
+def open_stream(path: str | Path, what: str = "file"):
+    """A binary file opened for a log written as it grows (see `sync`); one-line errors."""
+    path = Path(path)
+    if not path.parent.is_dir():
+        raise FileError(path, f"cannot write the {what}: no such directory")
+    try:
+        return open(path, "wb")
+    except OSError as error:
+        raise FileError(path, f"cannot write the {what}: {error.strerror}") from None
+
+
+def sync(stream) -> None:
+    """Hand a growing file's buffered bytes to the OS and make them durable (fsync)."""
+    stream.flush()
+    os.fsync(stream.fileno())

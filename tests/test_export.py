@@ -184,9 +184,11 @@ def test_live_controller_class_matches_the_jitted_step(recorded):
 # --- damaged and mismatched artifacts ---------------------------------------------------
 
 
-def _rewrite_header(data: bytes, **changes) -> bytes:
+def _rewrite_header(data: bytes, drop=(), **changes) -> bytes:
     header, payload = export.read_header(data)
     header |= changes
+    for key in drop:
+        del header[key]
     header["checksum"] = artifact._checksum(header, payload)
     body = json.dumps(header, sort_keys=True, separators=(",", ":")).encode()
     return export.MAGIC + struct.pack("<Q", len(body)) + body + payload
@@ -202,8 +204,6 @@ def _rewrite_header(data: bytes, **changes) -> bytes:
         (lambda d: d.replace(b'"variant":"baked"', b'"variant":"bakeD"'), "checksum mismatch"),
         (lambda d: b"PICKLE\x00\x01" + d[8:], "not a jaxwbc artifact: magic"),
         (lambda d: _rewrite_header(d, format_version=99), "unsupported artifact format_version 99"),
-        (lambda d: _rewrite_header(d, jax_version="0.1.0"),
-         "version mismatch: artifact exported with jax 0.1.0"),
         (lambda d: _rewrite_header(d, platforms=["cuda"]), "platform mismatch"),
     ],
 )  # fmt: skip
@@ -212,6 +212,49 @@ def test_damaged_or_mismatched_artifacts_are_refused(artifacts, tmp_path, damage
     path.write_bytes(damage(artifacts["baked"].read_bytes()))
     with pytest.raises(export.ArtifactError, match=message):
         export.load(path)
+
+
+def _days_ago(days: int) -> str:
+    import datetime
+
+    return (datetime.datetime.now(datetime.UTC).date() - datetime.timedelta(days=days)).isoformat()
+
+
+@pytest.mark.parametrize(
+    ("changes", "warning"),
+    [
+        ({}, None),  # this jax's own artifact
+        ({"jax_version": "0.9.0", "exported_on": _days_ago(30)}, None),  # older, in window
+        ({"jax_version": "0.9.0", "exported_on": _days_ago(400)}, "more than 180 days ago"),
+        ({"jax_version": "0.9.0", "exported_on": None}, "unrecorded date"),
+        ({"jax_version": "9.0.0"}, "newer than this jax"),
+    ],
+)
+def test_another_jax_is_accepted_where_jax_export_guarantees_it(artifacts, tmp_path, changes,
+                                                                 warning):  # fmt: skip
+    import warnings
+
+    from jaxwbc.export.loader import CompatibilityWarning
+
+    data = artifacts["baked"].read_bytes()
+    header, _ = export.read_header(data)
+    assert (
+        header["calling_convention_version"]
+        == jax.export.maximum_supported_calling_convention_version
+    )
+    drop = [key for key, value in changes.items() if value is None]
+    data = _rewrite_header(data, drop, **{k: v for k, v in changes.items() if v is not None})
+    path = tmp_path / "other_jax.jaxwbc"
+    path.write_bytes(data)
+    with warnings.catch_warnings(record=True) as caught:
+        warnings.simplefilter("always")
+        loaded = export.load(path)
+    messages = [str(w.message) for w in caught if issubclass(w.category, CompatibilityWarning)]
+    if warning is None:
+        assert messages == []
+    else:
+        assert len(messages) == 1 and warning in messages[0], messages
+    assert loaded.layouts == header["vectors"]  # it loads either way: a warning, not a refusal
 
 
 def test_params_file_round_trips_and_rejects_unknown_fields(tmp_path):

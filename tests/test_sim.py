@@ -388,7 +388,7 @@ def test_simulate_writes_metrics_timeseries_and_figures(tmp_path):
     path.write_text(text)
     out = tmp_path / "out"
     args = argparse.Namespace(
-        scenario=str(path), plant="kinematic", out=str(out), seed=1, no_plots=False
+        scenario=str(path), plant="kinematic", out=str(out), seed=1, no_plots=False, mcap=True
     )
     assert command.run(args) == 0
     summary = json.loads((out / "metrics.json").read_text())
@@ -398,3 +398,16 @@ def test_simulate_writes_metrics_timeseries_and_figures(tmp_path):
     assert data["variable/time"].shape == (10,)
     for name in ("force", "adaptation", "safety", "joints", "topview"):
         assert (out / f"{name}.png").stat().st_size > 1000
+    # the same samples in the run-log format, read back by the mcap package's own reader
+    from mcap.reader import make_reader
+
+    with open(out / "variable.mcap", "rb") as stream:
+        messages = [
+            (channel.topic, json.loads(message.data))
+            for _, channel, message in make_reader(stream).iter_messages()
+        ]
+    commands = [m for topic, m in messages if topic == "/jaxwbc/command"]
+    assert len(commands) == 10
+    np.testing.assert_array_equal(
+        [c["wheel_speeds"] + c["joint_speeds"] for c in commands], data["variable/qdot"]
+    )

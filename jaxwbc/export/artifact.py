@@ -43,6 +43,7 @@ switches `enable_*` are baked in both).
 from __future__ import annotations
 
 import dataclasses
+import datetime
 import hashlib
 import json
 import struct
@@ -190,6 +191,9 @@ def export(
         "jaxwbc_version": __version__,
         "jax_version": jax.__version__,
         "jaxlib_version": getattr(jax.lib, "__version__", ""),
+        # what jax.export's compatibility guarantees are stated in (export.loader)
+        "calling_convention_version": exported.calling_convention_version,
+        "exported_on": datetime.datetime.now(datetime.UTC).date().isoformat(),
         "platforms": list(platforms),
         "dtype": str(dtype),
         "variant": variant,

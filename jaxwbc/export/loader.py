@@ -2,7 +2,10 @@
 
 from __future__ import annotations
 
+import datetime
 import functools
+import re
+import warnings
 from pathlib import Path
 
 import jax
@@ -82,23 +85,65 @@ def bind_lapack_kernels() -> None:
     jax.jit(jnp.linalg.cholesky).lower(jnp.eye(2))
 
 
+class CompatibilityWarning(UserWarning):
+    """An artifact from another jax, outside what jax.export guarantees to run."""
+
+
+# jax.export's stated guarantees ("Compatibility guarantees" in its documentation):
+# backward compatibility, an artifact runs on a newer jax for 6 months after its export
+# (custom-call targets and calling conventions are kept that long); forward
+# compatibility, a newer jax's artifact on an older jax, is not guaranteed (unless
+# exported with an older calling convention, which this jax's supported range shows).
+BACKWARD_WINDOW_DAYS = 180
+
+
+def _version(text: str) -> tuple[int, ...]:
+    return tuple(int(part) for part in re.findall(r"\d+", text)[:3])
+
+
+def compatibility(header: dict, calling_convention: int, today: datetime.date | None = None):
+    """Why an artifact is outside jax.export's guarantees here (empty: inside them)."""
+    problems = []
+    low = jax.export.minimum_supported_calling_convention_version
+    high = jax.export.maximum_supported_calling_convention_version
+    if not low <= calling_convention <= high:
+        problems.append(
+            f"its calling convention version {calling_convention} is outside this jax's "
+            f"supported {low}..{high}"
+        )
+    exporter, here = header["jax_version"], jax.__version__
+    if _version(exporter) > _version(here):
+        problems.append(
+            f"it was exported by jax {exporter}, newer than this jax {here} (forward "
+            "compatibility is not guaranteed)"
+        )
+    elif exporter != here:
+        exported_on = header.get("exported_on")
+        today = today or datetime.datetime.now(datetime.UTC).date()
+        if exported_on is None:
+            problems.append(f"it was exported by jax {exporter} on an unrecorded date")
+        elif (today - datetime.date.fromisoformat(exported_on)).days > BACKWARD_WINDOW_DAYS:
+            problems.append(
+                f"it was exported by jax {exporter} on {exported_on}, more than "
+                f"{BACKWARD_WINDOW_DAYS} days ago (jax.export's backward-compatibility window)"
+            )
+    return problems
+
+
 def load(path: str | Path, *, check_versions: bool = True) -> LoadedController:
     """Read, check and deserialise an artifact written by `export` / `jaxwbc export`.
 
     Checks, in order: magic, lengths (truncation), header JSON, format version,
-    checksum, the jax version (the serialisation is only guaranteed within the
-    compatibility window of jax.export; a different jax raises unless
-    check_versions=False), the platform and the float64 setting of this process.
+    checksum, the platform and the float64 setting of this process, then the
+    deserialisation. An artifact from another jax is accepted where jax.export
+    guarantees it (`compatibility`: an older jax's within its 6-month window, a calling
+    convention this jax supports); outside that it still loads, with a
+    `CompatibilityWarning` saying why (`check_versions=False`: no warning).
 
     Raises:
         ArtifactError: naming the check that failed and what was expected.
     """
     header, payload = read_header(files.read_bytes(path, "artifact"))
-    if check_versions and header["jax_version"] != jax.__version__:
-        raise ArtifactError(
-            f"version mismatch: artifact exported with jax {header['jax_version']}, "
-            f"this process runs jax {jax.__version__} (pass check_versions=False to try)"
-        )
     platform = jax.default_backend()
     if platform not in header["platforms"]:
         raise ArtifactError(
@@ -115,4 +160,8 @@ def load(path: str | Path, *, check_versions: bool = True) -> LoadedController:
         raise ArtifactError(
             f"cannot deserialise the payload with jax {jax.__version__}: {error}"
         ) from error
+    if check_versions:
+        for problem in compatibility(header, exported.calling_convention_version):
+            warnings.warn(f"{path}: {problem}; it may fail or differ", CompatibilityWarning,
+                          stacklevel=2)  # fmt: skip
     return LoadedController(header, exported)

@@ -30,6 +30,11 @@ def add_parser(add_command) -> None:
         help="randomise the operator with this seed (none: the nominal operator)",
     )  # fmt: skip
     parser.add_argument("--no-plots", action="store_true", help="skip the PNG figures")
+    parser.add_argument(
+        "--mcap", action="store_true",
+        help="also write variable.mcap and fixed.mcap: the log samples in the format of "
+        "`jaxwbc run` logs (one reader for simulated and real runs)",
+    )  # fmt: skip
     parser.set_defaults(handler=run)
 
 
@@ -121,6 +126,16 @@ def run(args: argparse.Namespace) -> int:
         "metrics": table,
     }
     files.atomic_write(out / "metrics.json", json.dumps(summary, indent=2, default=_json_number))
+    if args.mcap:
+        from jaxwbc.deploy.mcap_log import write_simulation
+
+        for i, label in enumerate(LABELS):
+            one = {name: np.asarray(value[i]) for name, value in log._asdict().items()}
+            one["obstacles"] = np.asarray(scenario.obstacles)
+            one["obstacle_mask"] = np.asarray(scenario.obstacle_mask)
+            meta = {"controller": {"kind": "simulated", "label": label}, "plant": args.plant,
+                    "scenario": args.scenario, "seed": args.seed}  # fmt: skip
+            print("wrote", write_simulation(out / f"{label}.mcap", one, meta, scenario.dt))
     if not args.no_plots:
         from jaxwbc.sim import plots
 

@@ -151,16 +151,13 @@ class MjxPlant:
         """
         del hand_force
         data = state.data
-        R = data.site_xmat[self.tool_site].reshape(3, 3)
-        p_tool = data.site_xpos[self.tool_site]
-        f = -(R @ data.sensordata[self.force_adr : self.force_adr + 3])
-        tau = -(R @ data.sensordata[self.torque_adr : self.torque_adr + 3])
-        weight = jnp.stack(
-            [jnp.zeros_like(self.plank_mass), jnp.zeros_like(self.plank_mass),
-             -GRAVITY * self.plank_mass]
-        )  # fmt: skip
-        com = data.xipos[self.plank_body] - p_tool
-        wrench = jnp.concatenate([f - weight, tau - jnp.cross(com, weight)])
+        wrench = calibrated_wrench(
+            data.site_xmat[self.tool_site].reshape(3, 3),
+            data.sensordata[self.force_adr : self.force_adr + 3],
+            data.sensordata[self.torque_adr : self.torque_adr + 3],
+            data.xipos[self.plank_body] - data.site_xpos[self.tool_site],
+            self.plank_mass,
+        )
         return wrench.astype(sense.p_tool.dtype)
 
     def step(self, state: MjxState, command, hand_force, dt) -> MjxState:
@@ -175,23 +172,12 @@ class MjxPlant:
         h = dt / substeps
         dtype = state.data.qpos.dtype
         arm = command.joint_speeds.astype(dtype)
-        v, w = kinematics.unicycle_velocity(self.robot, command.wheel_speeds)
         force = hand_force.astype(dtype)
         wheels = command.wheel_speeds.astype(dtype)
 
         def one(state, _):
             data, reference = state
-            reference = jnp.concatenate(
-                [
-                    kinematics.integrate_base(self.robot, reference[:_BASE], wheels, h),
-                    reference[_BASE:] + h * arm,
-                ]
-            )
-            theta = data.qpos[_YAW]
-            feedforward = jnp.concatenate(
-                [jnp.stack([v * jnp.cos(theta), v * jnp.sin(theta), w]).astype(dtype), arm]
-            )
-            ctrl = feedforward + TRACKING_GAIN * (reference - data.qpos[:_CONTROLLED])
+            ctrl, reference = servo_setpoint(self.robot, reference, data.qpos, wheels, arm, h)
             return MjxState(self._physics_step(data, ctrl, force), reference), None
 
         state, _ = jax.lax.scan(one, state, None, length=substeps)
@@ -199,14 +185,54 @@ class MjxPlant:
 
     def _physics_step(self, data, ctrl, force):
         """forward, sensor_acc (MJX skips it without constraint rows), implicitfast."""
-        # the hand force at the far end, as a wrench about the plank's centre of mass
-        # (positions from the last forward: the state the force was computed for)
-        lever = data.site_xpos[self.end_site] - data.xipos[self.plank_body]
+        # positions from the last forward: the state the force was computed for
         xfrc = data.xfrc_applied.at[self.plank_body].set(
-            jnp.concatenate([force, jnp.cross(lever, force)])
+            end_force_wrench(data.site_xpos[self.end_site], data.xipos[self.plank_body], force)
         )
         data = data.replace(ctrl=ctrl, xfrc_applied=xfrc)
         with jax.numpy_rank_promotion("allow"):  # MJX relies on implicit broadcasting
             data = mjx.forward(self.model, data)
             data = mjx.sensor_acc(self.model, data)
             return mjx.implicit(self.model, data)
+
+
+def servo_setpoint(robot: Robot, reference, qpos, wheels, arm, h):
+    """The velocity servos' set-point over one physics step of h, and the new reference.
+
+    The reference (base x, y, theta by the exact unicycle, arm joints) is integrated from
+    the command; the set-point is the command's world-frame velocity plus
+    TRACKING_GAIN (reference - q). Shared by this plant and the native-MuJoCo simulated
+    robot (`jaxwbc.deploy.sim_robot`), so both track a command the same way.
+    """
+    dtype = qpos.dtype
+    v, w = kinematics.unicycle_velocity(robot, wheels)
+    reference = jnp.concatenate(
+        [
+            kinematics.integrate_base(robot, reference[:_BASE], wheels, h),
+            reference[_BASE:] + h * arm,
+        ]
+    )
+    theta = qpos[_YAW]
+    feedforward = jnp.concatenate(
+        [jnp.stack([v * jnp.cos(theta), v * jnp.sin(theta), w]).astype(dtype), arm]
+    )
+    return feedforward + TRACKING_GAIN * (reference - qpos[:_CONTROLLED]), reference
+
+
+def calibrated_wrench(R_world_tool, sensor_force, sensor_torque, com_from_tool, plank_mass):
+    """The F/T reading as the controller expects it, from MuJoCo's force/torque sensors.
+
+    Rotated to the world, negated (the wrench the load puts on the sensor) and calibrated:
+    the plank's weight W and its moment com x W about the tool point removed
+    (`MjxPlant.wrench` explains the signs).
+    """
+    f = -(R_world_tool @ sensor_force)
+    tau = -(R_world_tool @ sensor_torque)
+    zero = jnp.zeros_like(plank_mass)
+    weight = jnp.stack([zero, zero, -GRAVITY * plank_mass])
+    return jnp.concatenate([f - weight, tau - jnp.cross(com_from_tool, weight)])
+
+
+def end_force_wrench(p_end, plank_com, force):
+    """The hand force at the far end as a wrench (force, torque) about the plank's COM."""
+    return jnp.concatenate([force, jnp.cross(p_end - plank_com, force)])

@@ -1,0 +1,15 @@
+"""From simulation to the robot: the real-time loop and what stands around it.
+
+- `interface`: the `RobotInterface` Protocol (`start`, `read`, `send`, `stop`, `close`),
+  the time-stamped `Reading` and the `CommunicationError` a robot raises.
+- `sim_robot`: the shipped model stepped by native MuJoCo at wall-clock rate in its own
+  thread, with the simulated operator, sensor latency and jitter, and `faults`.
+- `watchdog`: the named safety rules, the ramp to zero and the latch.
+- `speed_profile`: the speed limits of a run (`collaborative` by default).
+- `backend`: the controller a loop runs (an exported artifact, or the live `jaxwbc.step`).
+- `loop`: `RealTimeLoop`, `jaxwbc run`'s perf_counter-scheduled loop.
+- `mcap_log`: every step streamed to MCAP (JSON messages), crash-safe by chunks.
+- `replay`: a logged run re-run through a controller (`jaxwbc replay`).
+- `ur`, `mir`: the hardware adapters (UR10e through ur_rtde, the MiR base through a
+  velocity callback), imported only when used; `hardware` joins them into one robot.
+"""

@@ -1,0 +1,88 @@
+"""The controller a run drives: an exported artifact, or the live `jaxwbc.step`.
+
+Both answer `step(observation, dt, reset) -> (Command, info)` on numpy arrays and say
+what they are (`describe`, written into the run's log so that `replay` can rebuild
+them). `reset` restarts the controller from `jaxwbc.init` on that observation: the
+first step of a run and the first step after a watchdog reset.
+"""
+
+from __future__ import annotations
+
+import hashlib
+from pathlib import Path
+
+import jax
+import numpy as np
+
+from jaxwbc import params_file
+from jaxwbc.control import controller as ctl
+from jaxwbc.control.live import _STEP
+from jaxwbc.control.robot import Robot
+from jaxwbc.deploy.interface import Command
+
+_INIT = jax.jit(ctl.init)
+
+
+def observation(reading, time: float) -> ctl.Observation:
+    """The controller's `Observation` of a `Reading` (numpy leaves) at loop time `time`."""
+    return ctl.Observation(
+        wrench=reading.wrench, base_pose=reading.base_pose, q_arm=reading.q_arm,
+        obstacles=reading.obstacles, obstacle_velocities=reading.obstacle_velocities,
+        obstacle_mask=reading.obstacle_mask, time=np.float64(time),
+    )  # fmt: skip
+
+
+class ArtifactBackend:
+    """An exported controller (`jaxwbc export`), with `params` if it is tunable."""
+
+    def __init__(self, path: str | Path, params: ctl.Params | None = None):
+        from jaxwbc.export.loader import load
+
+        self.path = str(path)
+        self.sha256 = hashlib.sha256(Path(path).read_bytes()).hexdigest()
+        self.loaded = load(path)
+        self.tunable = "params" in self.loaded.layouts
+        self._params = self.loaded.params_vector(params) if self.tunable else None
+        self.params = params
+        # committed to the device from the start: an uncommitted state on the first call and
+        # the committed output after it would be two jit cache entries (a second compile)
+        self._state = jax.device_put(self.loaded.zero_state(), jax.devices()[0])
+
+    def describe(self) -> dict:
+        header = self.loaded.header
+        params = params_file.to_json(self.params) if self.params is not None else header["params"]
+        return {"kind": "artifact", "artifact": self.path, "sha256": self.sha256,
+                "variant": header["variant"], "params": params}  # fmt: skip
+
+    def step(self, obs: ctl.Observation, dt: float, reset: bool):
+        vector = self.loaded.pack_input(obs, dt, reset)
+        self._state, output = self.loaded(vector, self._state, self._params)
+        named = self.loaded.unpack_output(output)
+        command = Command(
+            np.asarray(named.pop("command.wheel_speeds"), np.float64),
+            np.asarray(named.pop("command.joint_speeds"), np.float64),
+        )
+        return command, {k.removeprefix("info."): v for k, v in named.items()}
+
+
+class LiveBackend:
+    """`jaxwbc.step` with `params`, jitted once (the shared compiled step)."""
+
+    def __init__(self, params: ctl.Params, robot: Robot | None = None):
+        self.params = params.validate()
+        self.robot = (robot or Robot.mir100_ur10e()).validate()
+        self._state = None
+
+    def describe(self) -> dict:
+        return {"kind": "live", "params": params_file.to_json(self.params)}
+
+    def step(self, obs: ctl.Observation, dt: float, reset: bool):
+        obs = jax.tree_util.tree_map(np.asarray, obs)
+        if reset or self._state is None:
+            self._state = _INIT(self.params, self.robot, obs)
+        command, self._state, info = _STEP(self.params, self.robot, self._state, obs, dt)
+        command, info = jax.device_get((command, info))
+        return (
+            Command(np.asarray(command.wheel_speeds), np.asarray(command.joint_speeds)),
+            dict(info._asdict()),
+        )

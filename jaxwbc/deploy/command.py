@@ -1,0 +1,163 @@
+"""`jaxwbc run` (the real-time loop against a robot) and `jaxwbc replay` (a log re-run)."""
+
+from __future__ import annotations
+
+import argparse
+
+
+def add_parsers(add_command) -> None:
+    """Register `run` and `replay` with the CLI's `add_command`."""
+    from jaxwbc.deploy.faults import KINDS
+
+    run = add_command(
+        "run",
+        help="run the controller in real time against the simulated or the real robot",
+        description="Run an exported artifact (or the live controller) at the control rate "
+        "against a robot, with the watchdogs, the ramp-and-latch stop, the speed profile "
+        "and an MCAP log of every step. SIGUSR1 asks for a reset of a latched stop; "
+        "Ctrl-C stops (ramped) and closes the log.",
+    )
+    which = run.add_mutually_exclusive_group()
+    which.add_argument("--artifact", metavar="PATH", default=None,
+                       help="an exported controller (`jaxwbc export`)")  # fmt: skip
+    which.add_argument("--params", metavar="FILE", default=None,
+                       help="run the live controller with this parameter file")  # fmt: skip
+    run.add_argument(
+        "--robot", default="sim", metavar="ROBOT",
+        help="'sim' (native MuJoCo in real time), or MODULE:FUNCTION returning a "
+        "RobotInterface (e.g. your wiring of jaxwbc.deploy.hardware.HardwareRobot)",
+    )  # fmt: skip
+    run.add_argument("--rate", type=float, default=500.0, help="control rate, Hz")
+    run.add_argument("--duration", type=float, default=None, metavar="S",
+                     help="stop after S seconds (none: until Ctrl-C)")  # fmt: skip
+    run.add_argument("--log", default="run.mcap", metavar="PATH", help="the MCAP log")
+    run.add_argument("--profile", choices=("collaborative", "full"), default="collaborative",
+                     help="speed limits (jaxwbc/deploy/speed_profile.py)")  # fmt: skip
+    run.add_argument("--watchdog", metavar="FILE", default=None,
+                     help="TOML with a [watchdog] table of thresholds")  # fmt: skip
+    run.add_argument("--pin", type=int, default=None, metavar="CORE",
+                     help="pin the loop's thread to this core")  # fmt: skip
+    sim = run.add_argument_group("simulated robot (--robot sim)")
+    sim.add_argument("--scenario", default="shuttle", help="start pose, operator, obstacles")
+    sim.add_argument("--seed", type=int, default=None,
+                     help="operator draw (none: the nominal operator)")  # fmt: skip
+    sim.add_argument("--latency", type=float, default=0.0, metavar="S", help="sensor latency")
+    sim.add_argument("--jitter", type=float, default=0.0, metavar="S",
+                     help="further uniform sensor delay per read")  # fmt: skip
+    sim.add_argument(
+        "--inject", action="append", default=[], metavar="KIND@S[+D]",
+        help=f"inject a fault S seconds in, for D seconds; KIND in {', '.join(KINDS)}",
+    )  # fmt: skip
+    run.set_defaults(handler=run_command)
+
+    replay = add_command(
+        "replay",
+        help="re-run a logged run's observations through a controller",
+        description="Feed the observations of a `jaxwbc run` log to its controller (the "
+        "same artifact or the logged parameters: reproduces the commands) or to other "
+        "parameters (what they would have commanded); the last line is the largest "
+        "command difference.",
+    )
+    replay.add_argument("log", metavar="LOG.mcap")
+    replay.add_argument("--params", metavar="FILE", default=None,
+                        help="replay the live controller with these parameters")  # fmt: skip
+    replay.add_argument("--artifact", metavar="PATH", default=None,
+                        help="the run's artifact (default: its logged path)")  # fmt: skip
+    replay.set_defaults(handler=replay_command)
+
+
+def _robot(args):
+    from jaxwbc.errors import ConfigError
+
+    if args.robot == "sim":
+        from jaxwbc.deploy import faults
+        from jaxwbc.deploy.sim_robot import SimRobot
+
+        injected = tuple(faults.parse(text) for text in args.inject)
+        return SimRobot(args.scenario, latency=args.latency, jitter=args.jitter,
+                        faults=injected, seed=args.seed)  # fmt: skip
+    if args.inject:
+        raise ConfigError("--inject", args.inject, "faults are injected into --robot sim only")
+    module_name, sep, function = args.robot.partition(":")
+    if not sep:
+        raise ConfigError("--robot", args.robot, "must be 'sim' or MODULE:FUNCTION")
+    import importlib
+
+    try:
+        factory = getattr(importlib.import_module(module_name), function)
+    except (ImportError, AttributeError) as error:
+        raise ConfigError("--robot", args.robot, f"cannot be imported: {error}") from None
+    return factory()
+
+
+def run_command(args: argparse.Namespace) -> int:
+    import signal
+
+    import jax
+
+    jax.config.update("jax_enable_x64", True)
+    from jaxwbc import __version__, files, params_file
+    from jaxwbc.control.controller import Params
+    from jaxwbc.control.robot import Robot
+    from jaxwbc.deploy import backend as backend_lib
+    from jaxwbc.deploy import speed_profile
+    from jaxwbc.deploy.loop import RealTimeLoop
+    from jaxwbc.deploy.mcap_log import McapLog
+    from jaxwbc.deploy.watchdog import WatchdogConfig
+
+    profile = speed_profile.get(args.profile)
+    watchdog = WatchdogConfig()
+    if args.watchdog:
+        table = files.read_toml(args.watchdog, "watchdog file")
+        watchdog = WatchdogConfig.from_dict(table.get("watchdog", {}), "watchdog")
+    robot_geometry = Robot.mir100_ur10e()
+    if args.artifact:
+        probe = backend_lib.ArtifactBackend(args.artifact)
+        params = None
+        if probe.tunable:
+            params = profile.params(params_file.from_json(probe.loaded.header["params"]),
+                                    robot_geometry)  # fmt: skip
+        backend = backend_lib.ArtifactBackend(args.artifact, params) if params else probe
+    else:
+        params = params_file.read(args.params) if args.params else Params.default()
+        backend = backend_lib.LiveBackend(profile.params(params, robot_geometry), robot_geometry)
+    robot = _robot(args)
+    loop = RealTimeLoop(robot, backend, rate=args.rate, watchdog=watchdog, profile=profile,
+                        pin=args.pin)  # fmt: skip
+    metadata = {
+        "controller": backend.describe(), "rate": args.rate, "profile": args.profile,
+        "watchdog": loop.watchdog.config.__dict__, "robot": args.robot,
+        "scenario": args.scenario if args.robot == "sim" else None, "inject": args.inject,
+        "versions": {"jaxwbc": __version__, "jax": jax.__version__},
+    }  # fmt: skip
+    loop.log = McapLog(args.log, metadata)
+    signal.signal(signal.SIGUSR1, lambda *_: loop.request_reset())
+    signal.signal(signal.SIGINT, lambda *_: loop.request_stop())
+    signal.signal(signal.SIGTERM, lambda *_: loop.request_stop())
+    print(f"run: {args.robot} robot at {args.rate:g} Hz, {args.profile} profile, log {args.log}"
+          " (Ctrl-C stops; kill -USR1 resets a latched stop)", flush=True)  # fmt: skip
+    summary = loop.run(args.duration)
+    work = sorted(summary.work)
+    p99 = work[int(0.99 * (len(work) - 1))] if work else float("nan")
+    print(f"{summary.steps} steps, {summary.controller_steps} controller steps, "
+          f"{summary.missed} deadline misses, step + I/O p99 {1e6 * p99:.0f} us, "
+          f"{summary.resets} resets, {summary.speed_limited} speed-limited")  # fmt: skip
+    for time_s, rule, detail in summary.trips:
+        print(f"  trip at {time_s:.3f} s: {rule}: {detail}")
+    print(f"wrote {args.log}")
+    return 0
+
+
+def replay_command(args: argparse.Namespace) -> int:
+    import jax
+
+    jax.config.update("jax_enable_x64", True)
+    from jaxwbc.deploy.replay import replay
+
+    result = replay(args.log, args.params, args.artifact)
+    what = f"the parameters of {args.params}" if args.params else "the run's own controller"
+    print(f"replayed {len(result.steps)} controller steps of {args.log} with {what} "
+          f"({result.controller['kind']})")  # fmt: skip
+    print(f"max command difference: {result.max_difference:.3g} rad/s over "
+          f"{len(result.steps)} steps")  # fmt: skip
+    return 0

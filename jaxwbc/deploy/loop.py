@@ -1,0 +1,329 @@
+"""The real-time loop of `jaxwbc run`: read, check, control, send, log, once a period.
+
+Scheduling is by `time.perf_counter()`: cycle k is due at t0 + k / rate and the loop
+sleeps until then (`time.sleep`, which releases the GIL for the simulated robot's
+thread; no busy wait). A cycle that starts more than a whole period late skips to the
+next due time (each skipped period counts as a miss). With `pin` the loop's thread is
+pinned to that core (`os.sched_setaffinity` on its thread id).
+
+One cycle:
+
+    reading = robot.read()              (CommunicationError: no reading this cycle)
+    trips = watchdog.check(now, reading)
+    running: command = speed_profile.guard(controller.step(obs, dt, reset))
+    ramping / latched: command = SafeStop's ramp, then zeros
+    robot.send(command)
+    log observation, command, info, timing, events
+
+`dt` given to the controller is the nominal period, not the measured one: the
+controller's discretisation is fixed, and timing trouble is the deadline rule's job. A
+read that fails holds the last command until the `comm-loss` rule trips. A
+non-finite controller output is never sent: it trips `controller-fault` at once and the
+ramp starts from the last command that was sent.
+"""
+
+from __future__ import annotations
+
+import dataclasses
+import math
+import os
+import sys
+import threading
+import time
+
+import numpy as np
+
+from jaxwbc.deploy import backend as backend_lib
+from jaxwbc.deploy import speed_profile as profile_lib
+from jaxwbc.deploy import watchdog as watchdog_lib
+from jaxwbc.deploy.interface import Command, CommunicationError, RobotInterface
+from jaxwbc.errors import ConfigError
+
+
+@dataclasses.dataclass
+class RunSummary:
+    steps: int = 0
+    controller_steps: int = 0
+    missed: int = 0
+    trips: list = dataclasses.field(default_factory=list)  # (time s, rule, detail)
+    resets: int = 0
+    speed_limited: int = 0
+    non_finite_sent: int = 0
+    work: list = dataclasses.field(default_factory=list)  # s, step + I/O of every cycle
+    lateness: list = dataclasses.field(default_factory=list)  # s, wake-up after the due time
+
+
+class RealTimeLoop:
+    """Runs `backend` against `robot` at `rate` Hz (see the module docstring).
+
+    `request_reset()` and `request_stop()` may be called from any thread (or a signal
+    handler): they take effect at the next cycle.
+    """
+
+    def __init__(
+        self,
+        robot: RobotInterface,
+        backend,
+        *,
+        rate: float = 500.0,
+        watchdog: watchdog_lib.WatchdogConfig | None = None,
+        profile: profile_lib.SpeedProfile | None = None,
+        log=None,
+        pin: int | None = None,
+        metadata: dict | None = None,
+    ):
+        if not (math.isfinite(rate) and rate > 0):
+            raise ConfigError("--rate", rate, "must be a finite number of Hz > 0")
+        if pin is not None and pin not in os.sched_getaffinity(0):
+            raise ConfigError("--pin", pin, f"must be one of this process's cores "
+                              f"{sorted(os.sched_getaffinity(0))}")  # fmt: skip
+        self.robot, self.backend, self.log = robot, backend, log
+        self.period = 1.0 / rate
+        self.watchdog = watchdog_lib.Watchdog(
+            watchdog or watchdog_lib.WatchdogConfig(), self.period
+        )
+        self.safe_stop = watchdog_lib.SafeStop(self.watchdog.config)
+        self.profile = profile or profile_lib.PROFILES["collaborative"]
+        params = getattr(backend, "params", None)
+        robot_geometry = getattr(backend, "robot", None)
+        if robot_geometry is None:
+            from jaxwbc.control.robot import Robot
+
+            robot_geometry = Robot.mir100_ur10e()
+        if params is None:
+            from jaxwbc.control.controller import Params
+
+            params = Params.default()
+        self.limits = self.profile.limits(params, robot_geometry)
+        self.pin = pin
+        self.metadata = metadata or {}
+        self._reset_requested = threading.Event()
+        self._stop_requested = threading.Event()
+        self.summary = RunSummary()
+        self._active_rules: set[str] = set()
+        self._stopped = False
+
+    def request_reset(self) -> None:
+        self._reset_requested.set()
+
+    def request_stop(self) -> None:
+        self._stop_requested.set()
+
+    # ------------------------------------------------------------------------------
+
+    def run(self, duration: float | None = None) -> RunSummary:
+        """Run until `duration` s have passed, `request_stop`, or Ctrl-C; then stop safely."""
+        if self.pin is not None:
+            os.sched_setaffinity(threading.get_native_id(), {self.pin})
+        switch = sys.getswitchinterval()
+        sys.setswitchinterval(1e-4)  # a background thread hands the GIL back within 0.1 ms
+        self.robot.start()
+        compiled = self._warm_up()  # s, reported in the start event
+        self._t0 = time.perf_counter()
+        self._wall0 = time.time_ns()
+        self.watchdog.start(self._t0)
+        self._last_sent = Command.zero()
+        self._reset_next = True
+        self._event(
+            self._t0,
+            "start",
+            "",
+            f"rate {1 / self.period:g} Hz, profile {self.profile.name}, "
+            f"controller compiled in {compiled:.2f} s",
+        )
+        k = 0
+        try:
+            while not self._stop_requested.is_set():
+                due = self._t0 + k * self.period
+                if duration is not None and due - self._t0 >= duration:
+                    break
+                delay = due - time.perf_counter()
+                if delay > 0:
+                    time.sleep(delay)
+                self._cycle(k, due)
+                k += 1
+                behind = math.floor((time.perf_counter() - self._t0) / self.period) - k
+                if behind > 0:  # a whole period lost: skip to the next due time
+                    self.summary.missed += behind
+                    k += behind
+        finally:
+            self._shutdown()
+            sys.setswitchinterval(switch)
+        return self.summary
+
+    def _warm_up(self) -> float:
+        """Compile the controller on a first reading before the clock starts (s taken).
+
+        The command is not sent: the first cycle restarts the controller (reset) anyway.
+        """
+        start = time.perf_counter()
+        while True:
+            try:
+                reading = self.robot.read()
+                break
+            except CommunicationError:
+                if time.perf_counter() - start > 5.0:
+                    raise
+                time.sleep(self.period)
+        self.backend.step(backend_lib.observation(reading, 0.0), self.period, True)
+        compiled = time.perf_counter() - start
+        # begin when the robot streams fresh data (a busy compile may have starved it)
+        bound = min(self.watchdog.config.wrench_max_age, self.watchdog.config.joints_max_age)
+        waited = time.perf_counter()
+        while time.perf_counter() - waited < 2.0:
+            try:
+                reading = self.robot.read()
+            except CommunicationError:
+                continue
+            now = time.perf_counter()
+            if max(now - stamp for stamp in reading.stamps.values()) < bound / 2:
+                break
+            time.sleep(self.period)
+        return compiled
+
+    def _cycle(self, k: int, due: float) -> None:
+        wake = time.perf_counter()
+        try:
+            reading = self.robot.read()
+        except CommunicationError:
+            reading = None
+        self.watchdog.note_read(wake, reading is not None)
+        t_read = time.perf_counter()
+        for stamp, text in getattr(self.robot, "events", lambda: [])():
+            self._event(stamp, "fault", "", text)
+        trips = self.watchdog.check(t_read, reading)
+        if self._reset_requested.is_set():
+            self._reset_requested.clear()
+            self._try_reset(t_read, trips)
+        ran = reset = False
+        controller_command = None
+        limited = False
+        info = {}
+        if self.safe_stop.mode == watchdog_lib.RUNNING and not trips and reading is None:
+            controller_command = self._last_sent  # a read failed: hold until comm-loss trips
+        elif self.safe_stop.mode == watchdog_lib.RUNNING and not trips:
+            obs = backend_lib.observation(reading, t_read - self._t0)
+            reset = self._reset_next
+            controller_command, info = self.backend.step(obs, self.period, reset)
+            self._reset_next = False
+            ran = True
+            finite = bool(np.isfinite(controller_command.vector()).all())
+            self.watchdog.note_controller(bool(info.get("fault", 0)) or not finite)
+            if not finite:
+                trips = [("controller-fault", "non-finite command from the controller")]
+        t_control = time.perf_counter()
+        if trips:
+            self._trip(t_control, trips)
+        if self.safe_stop.mode == watchdog_lib.RUNNING:
+            command, limited = profile_lib.guard(controller_command, self.limits)
+            self.summary.speed_limited += limited
+        else:
+            command = self.safe_stop.command(t_control)
+            if self.safe_stop.mode == watchdog_lib.LATCHED and not self._stopped:
+                self._robot_stop()
+        if not np.isfinite(command.vector()).all():  # cannot happen; counted if it did
+            self.summary.non_finite_sent += 1
+            command = Command.zero()
+        stamp = time.perf_counter()
+        try:
+            self.robot.send(command, stamp)
+            sent = True
+        except CommunicationError:
+            sent = False
+        self.watchdog.note_send(stamp, sent)
+        self._last_sent = command
+        t_sent = time.perf_counter()
+        missed = t_sent > due + self.period
+        self.watchdog.note_cycle(missed)
+        self.summary.steps += 1
+        self.summary.controller_steps += ran
+        self.summary.missed += missed
+        self.summary.work.append(t_sent - wake)
+        self.summary.lateness.append(wake - due)
+        if self.log is not None:
+            self._log(k, due, reading, command, controller_command, info, ran, reset, limited,
+                      (wake, t_read, t_control, t_sent), missed)  # fmt: skip
+
+    def _trip(self, now: float, trips) -> None:
+        was_running = self.safe_stop.mode == watchdog_lib.RUNNING
+        if was_running:
+            self.safe_stop.trip(now, self._last_sent)
+            self._stopped = False
+            self._reset_next = True
+        for rule, detail in trips:
+            if was_running or rule not in self._active_rules:
+                self.summary.trips.append((now - self._t0, rule, detail))
+                self._event(now, "trip", rule, detail)
+        self._active_rules = {rule for rule, _ in trips}
+
+    def _try_reset(self, now: float, trips) -> None:
+        if self.safe_stop.mode == watchdog_lib.RUNNING:
+            return
+        if trips:
+            self._event(now, "reset-refused", ",".join(r for r, _ in trips), "rules still trip")
+            return
+        self.safe_stop.reset()
+        self._active_rules = set()
+        self.summary.resets += 1
+        self._event(now, "reset", "", "latch cleared; the controller restarts from rest")
+
+    def _robot_stop(self) -> None:
+        self._stopped = True
+        try:
+            self.robot.stop()
+        except CommunicationError:
+            pass
+
+    def _shutdown(self) -> None:
+        now = time.perf_counter()
+        self._event(now, "end", "", f"{self.summary.steps} steps, {self.summary.missed} missed")
+        try:
+            self.robot.send(Command.zero(), now)
+        except CommunicationError:
+            pass
+        self._robot_stop()
+        self.robot.close()
+        if self.log is not None:
+            self.log.close()
+
+    # --- logging ----------------------------------------------------------------------
+
+    def _time_ns(self, stamp: float) -> int:
+        return self._wall0 + round((stamp - self._t0) * 1e9)
+
+    def _event(self, stamp: float, kind: str, rule: str, detail: str) -> None:
+        if self.log is not None:
+            self.log.write("/jaxwbc/event", self._time_ns(stamp),
+                           {"kind": kind, "rule": rule, "detail": detail,
+                            "time": stamp - self._t0})  # fmt: skip
+
+    def _log(self, k, due, reading, command, controller_command, info, ran, reset, limited,
+             stamps, missed) -> None:  # fmt: skip
+        wake, t_read, t_control, t_sent = stamps
+        t = self._time_ns(due)
+        if reading is not None:
+            self.log.write("/jaxwbc/observation", t, {
+                "step": k, "time": t_read - self._t0, "dt": self.period, "reset": reset,
+                "wrench": reading.wrench, "base_pose": reading.base_pose, "q_arm": reading.q_arm,
+                "obstacles": reading.obstacles,
+                "obstacle_velocities": reading.obstacle_velocities,
+                "obstacle_mask": reading.obstacle_mask,
+                "ages": {s: t_read - v for s, v in reading.stamps.items()}
+                | {"command": t_read - reading.command_stamp},
+            })  # fmt: skip
+        self.log.write("/jaxwbc/command", t, {
+            "step": k, "wheel_speeds": command.wheel_speeds, "joint_speeds": command.joint_speeds,
+        })  # fmt: skip
+        message = {"step": k, "mode": self.safe_stop.mode, "ran": ran, "reset": reset,
+                   "speed_limited": limited}  # fmt: skip
+        if controller_command is not None:
+            message["controller_command"] = {
+                "wheel_speeds": controller_command.wheel_speeds,
+                "joint_speeds": controller_command.joint_speeds,
+            }
+            message |= {k_: np.asarray(v) for k_, v in info.items()}
+        self.log.write("/jaxwbc/info", t, message)
+        self.log.write("/jaxwbc/timing", t, {
+            "step": k, "lateness": wake - due, "read": t_read - wake, "control": t_control - t_read,
+            "send": t_sent - t_control, "work": t_sent - wake, "missed": missed,
+        })  # fmt: skip

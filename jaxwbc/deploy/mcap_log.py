@@ -1,0 +1,189 @@
+"""Every control step streamed to an MCAP file, JSON-encoded, and read back.
+
+Topics (message encoding `json`, each with a JSON Schema, so Foxglove shows the fields):
+
+    /jaxwbc/observation  step, time, dt, reset, the `Observation` fields, sensor ages
+    /jaxwbc/command      step, wheel_speeds, joint_speeds: what was sent to the drives
+    /jaxwbc/info         step, mode, ran, reset, the controller's own command and `Info`
+    /jaxwbc/timing       step, lateness, read, control, send, work (s), missed
+    /jaxwbc/event        kind (trip, reset, reset-refused, fault, start, end), rule, detail
+
+`log_time` (and `publish_time`) is the step's time stamp in ns since the Unix epoch:
+the wall clock at the run's start plus the loop's monotonic time. The run's
+description (controller, parameters, rate, profile, watchdog thresholds, versions) is
+an MCAP metadata record named `jaxwbc`, each value a JSON string.
+
+Crash safety: messages go into chunks, and the chunk is closed and the file flushed to
+the operating system at least every `flush_period` (0.5 s) of log time, so a killed
+process (`kill -9`) leaves every chunk but the open one: at most `flush_period` lost
+(a power cut may lose what the OS had not written; `fsync_period` bounds that too).
+Such a file has no summary section; `read` (the `mcap` package's stream reader) reads it
+to its last whole chunk. Chunks are uncompressed: no codec to install.
+"""
+
+from __future__ import annotations
+
+import json
+import struct
+import time
+from pathlib import Path
+
+import numpy as np
+
+from jaxwbc import files
+from jaxwbc.errors import FileError
+
+TOPICS = (
+    "/jaxwbc/observation", "/jaxwbc/command", "/jaxwbc/info", "/jaxwbc/timing", "/jaxwbc/event",
+)  # fmt: skip
+METADATA_NAME = "jaxwbc"
+_SCHEMAS = {
+    "/jaxwbc/observation": ["step", "time", "dt", "reset", "wrench", "base_pose", "q_arm",
+                            "obstacles", "obstacle_velocities", "obstacle_mask", "ages"],
+    "/jaxwbc/command": ["step", "wheel_speeds", "joint_speeds"],
+    "/jaxwbc/info": ["step", "mode", "ran", "reset", "speed_limited", "controller_command"],
+    "/jaxwbc/timing": ["step", "lateness", "read", "control", "send", "work", "missed"],
+    "/jaxwbc/event": ["kind", "rule", "detail"],
+}  # fmt: skip
+
+
+def _plain(value):
+    if isinstance(value, np.ndarray):
+        return value.tolist()
+    if isinstance(value, np.generic):
+        return value.item()
+    raise TypeError(f"not JSON: {type(value).__name__}")
+
+
+def encode(message: dict) -> bytes:
+    """JSON of a message; floats keep every bit (Python's repr), so replays are exact."""
+    return json.dumps(message, default=_plain, allow_nan=True).encode()
+
+
+class McapLog:
+    """An MCAP writer for one run (see the module docstring). Use as a context manager."""
+
+    def __init__(self, path: str | Path, metadata: dict, *, flush_period: float = 0.5,
+                 fsync_period: float = 5.0):  # fmt: skip
+        from mcap.writer import CompressionType, Writer
+
+        self.path = Path(path)
+        self._file = files.open_stream(self.path, "log")
+        self._writer = Writer(self._file, compression=CompressionType.NONE)
+        self._writer.start(profile="", library="jaxwbc")
+        self._channels = {}
+        for topic in TOPICS:
+            schema = {"type": "object", "title": topic,
+                      "properties": {name: {} for name in _SCHEMAS[topic]}}  # fmt: skip
+            schema_id = self._writer.register_schema(
+                name=topic.rsplit("/", 1)[-1], encoding="jsonschema",
+                data=json.dumps(schema).encode(),
+            )  # fmt: skip
+            self._channels[topic] = self._writer.register_channel(
+                topic=topic, message_encoding="json", schema_id=schema_id
+            )
+        self._writer.add_metadata(
+            METADATA_NAME, {k: json.dumps(v, default=_plain) for k, v in metadata.items()}
+        )
+        self._sequence = 0
+        self.flush_period = flush_period
+        self.fsync_period = fsync_period
+        self._last_flush = None
+        self._last_fsync = time.monotonic()
+        self._writer.flush()
+
+    def write(self, topic: str, log_time_ns: int, message: dict) -> None:
+        self._sequence += 1
+        self._writer.add_message(
+            channel_id=self._channels[topic], log_time=log_time_ns, data=encode(message),
+            publish_time=log_time_ns, sequence=self._sequence,
+        )  # fmt: skip
+        if self._last_flush is None:
+            self._last_flush = log_time_ns
+        if log_time_ns - self._last_flush >= self.flush_period * 1e9:
+            self.flush()
+            self._last_flush = log_time_ns
+
+    def flush(self) -> None:
+        """Close the open chunk and hand everything to the OS (fsync now and then)."""
+        self._writer.flush()
+        if time.monotonic() - self._last_fsync >= self.fsync_period:
+            files.sync(self._file)
+            self._last_fsync = time.monotonic()
+
+    def close(self) -> None:
+        self._writer.finish()
+        files.sync(self._file)
+        self._file.close()
+
+    def __enter__(self) -> McapLog:
+        return self
+
+    def __exit__(self, *exc) -> None:
+        self.close()
+
+
+def read(path: str | Path) -> tuple[dict, dict[str, list[tuple[int, dict]]]]:
+    """(metadata, {topic: [(log_time ns, message)]}) of a log, finished or cut short."""
+    from mcap.exceptions import McapError
+    from mcap.records import Channel, Message, Metadata
+    from mcap.stream_reader import StreamReader
+
+    metadata: dict | None = None
+    topics: dict[str, list] = {topic: [] for topic in TOPICS}
+    channels: dict[int, str] = {}
+    try:
+        stream = open(path, "rb")
+    except OSError as error:
+        raise FileError(path, f"cannot read the log: {error.strerror}") from None
+    with stream:
+        try:
+            for record in StreamReader(stream, skip_magic=False).records:
+                if isinstance(record, Channel):
+                    channels[record.id] = record.topic
+                elif isinstance(record, Message) and record.channel_id in channels:
+                    topic = channels[record.channel_id]
+                    message = files.parse_json(record.data, f"{path} {topic}")
+                    topics.setdefault(topic, []).append((record.log_time, message))
+                elif isinstance(record, Metadata) and record.name == METADATA_NAME:
+                    metadata = {
+                        k: files.parse_json(v, f"{path} metadata")
+                        for k, v in record.metadata.items()
+                    }
+        except (McapError, EOFError, ValueError, struct.error):
+            pass  # a file cut short (a killed run): everything up to its last whole record
+    if metadata is None:
+        raise FileError(path, "not a jaxwbc run log (no 'jaxwbc' metadata record)")
+    return metadata, topics
+
+
+def write_simulation(path: str | Path, arrays: dict, metadata: dict, dt: float) -> Path:
+    """A `jaxwbc simulate` rollout's log samples as a run log (same topics and fields).
+
+    `arrays` are one controller's `jaxwbc.sim.loop.Log` fields by name, each with a
+    leading time axis; log_time is the simulated time. /jaxwbc/info has `mode`
+    "simulated" and the logged `Info` fields; there is no /jaxwbc/timing.
+    """
+    obstacles = np.asarray(arrays["obstacles"])
+    mask = np.asarray(arrays["obstacle_mask"])
+    with McapLog(path, metadata) as log:
+        times = np.asarray(arrays["time"])
+        for k, t in enumerate(times):
+            stamp = round(float(t) * 1e9)
+            qdot = np.asarray(arrays["qdot"][k])
+            log.write("/jaxwbc/observation", stamp, {
+                "step": k, "time": float(t), "dt": dt, "reset": k == 0,
+                "wrench": arrays["wrench"][k], "base_pose": arrays["base_pose"][k],
+                "q_arm": arrays["q_arm"][k], "obstacles": obstacles,
+                "obstacle_velocities": np.zeros_like(obstacles), "obstacle_mask": mask,
+            })  # fmt: skip
+            log.write("/jaxwbc/command", stamp,
+                      {"step": k, "wheel_speeds": qdot[:2], "joint_speeds": qdot[2:]})  # fmt: skip
+            log.write("/jaxwbc/info", stamp, {
+                "step": k, "mode": "simulated", "ran": True, "reset": k == 0,
+                **{name: arrays[name][k] for name in (
+                    "tank_energy", "mass", "damping", "distance", "fault", "hand_force",
+                    "p_end", "p_ref",
+                )},
+            })  # fmt: skip
+    return Path(path)

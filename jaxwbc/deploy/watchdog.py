@@ -1,0 +1,239 @@
+"""The watchdogs: named safety rules, the ramp to zero, and the latch.
+
+Every rule has a name (the `rule` of its `/jaxwbc/event`), a threshold in
+`WatchdogConfig` (a `[watchdog]` TOML table for `jaxwbc run --watchdog FILE`), and a
+test that injects the fault it exists for (`jaxwbc.deploy.faults.RULE`):
+
+| rule | trips when |
+|---|---|
+| stale-wrench, stale-joints, stale-base | that sensor's sample is older than its bound |
+| non-finite | any reading is NaN or infinite |
+| wrench-limit | the force or the torque at the tool exceeds its limit |
+| grip-lost | the sensed force, low-passed (`grip_filter`), falls from above |
+|  | `grip_force_from` to below `grip_force_to` within `grip_window` (they let go) |
+| command-ack | commands sent longer than its bound after the last one the drives applied |
+| comm-loss | reads or sends failing for longer than `comm_timeout` |
+| deadline | `deadline_misses` consecutive cycles whose step + I/O ended past the period |
+| controller-fault | `controller_faults` consecutive steps with the controller's fault flag |
+
+The grip rule's limit: the sensed force is not the person's pull, it also carries the
+load's inertia (a 5 kg plank decelerating with the admittance at 3 m/s^2 reads 15 N
+after the person has let go). A release while the load is slow or steady shows as the
+drop the rule looks for; a release while the robot decelerates hard does not, and on
+the simulated robot the rule did not catch one (measured: README). Compensating the
+inertia (the pull = F_sensed + m a_load) needs the load's measured acceleration: not
+done; the commanded acceleration, differenced at the control rate, was too noisy.
+
+A trip starts `SafeStop`'s ramp: the last command sent is scaled linearly to zero, every
+drive reaching zero at the same instant, in T = min(max_i |u_i| / a_i, `ramp_time_max`)
+(a_i the wheel or joint deceleration): the motion keeps its direction while it stops,
+and no drive decelerates faster than its bound unless that bound cannot meet
+`ramp_time_max`. Then the robot's own stop, and the latch: zero commands until `reset`,
+which is refused while any rule still trips.
+"""
+
+from __future__ import annotations
+
+import collections
+import dataclasses
+import math
+
+import numpy as np
+
+from jaxwbc.control.robot import N_WHEELS
+from jaxwbc.deploy.interface import Command, Reading
+from jaxwbc.errors import ConfigError
+
+RULES = (
+    "stale-wrench", "stale-joints", "stale-base", "non-finite", "wrench-limit", "grip-lost",
+    "command-ack", "comm-loss", "deadline", "controller-fault",
+)  # fmt: skip
+
+
+@dataclasses.dataclass(frozen=True)
+class WatchdogConfig:
+    """Thresholds of the rules (seconds unless said). `None` bounds are set from the period."""
+
+    wrench_max_age: float | None = None  # default: 3 control periods
+    joints_max_age: float | None = None  # default: 3 control periods
+    base_max_age: float | None = None  # default: 3 control periods (a MiR pose at 10-20 Hz
+    #   needs ~0.15 s: set it for the installation)
+    force_limit: float = 80.0  # N: three times the simulated person's most comfortable pull
+    torque_limit: float = 200.0  # N m about the tool: force_limit at the plank's far end
+    grip_force_from: float = 10.0  # N
+    grip_force_to: float = 2.0  # N
+    grip_window: float = 0.25  # s: a person slowing to a stop takes longer than this
+    grip_filter: float = 0.05  # s: time constant of the low-pass on |F|
+    command_ack_max_age: float | None = None  # default: 10 control periods
+    comm_timeout: float | None = None  # default: 5 control periods
+    deadline_misses: int = 5
+    controller_faults: int = 3
+    wheel_deceleration: float = 20.0  # rad/s^2 (1.25 m/s^2 at the MiR100's wheels)
+    joint_deceleration: float = 4.0  # rad/s^2
+    ramp_time_max: float = 0.5
+
+    @classmethod
+    def from_dict(cls, table: dict, source: str = "watchdog") -> WatchdogConfig:
+        names = {f.name for f in dataclasses.fields(cls)}
+        for key, value in table.items():
+            if key not in names:
+                raise ConfigError(
+                    f"{source}.{key}", value, f"unknown key; allowed: {sorted(names)}"
+                )
+            if isinstance(value, bool) or not isinstance(value, int | float):
+                raise ConfigError(f"{source}.{key}", value, "must be a number")
+            if not (math.isfinite(value) and value > 0):
+                raise ConfigError(f"{source}.{key}", value, "must be a finite number > 0")
+        config = cls(**table)
+        if config.grip_force_to >= config.grip_force_from:
+            raise ConfigError(
+                f"{source}.grip_force_to", config.grip_force_to, "must be < grip_force_from"
+            )
+        return config
+
+    def resolved(self, period: float) -> WatchdogConfig:
+        """The config with every `None` bound set from the control period."""
+        defaults = {
+            "wrench_max_age": 3 * period, "joints_max_age": 3 * period,
+            "base_max_age": 3 * period, "command_ack_max_age": 10 * period,
+            "comm_timeout": 5 * period,
+        }  # fmt: skip
+        return dataclasses.replace(
+            self, **{k: v for k, v in defaults.items() if getattr(self, k) is None}
+        )
+
+
+class Watchdog:
+    """Evaluates the rules once per cycle; `check` returns the (rule, detail) that trip."""
+
+    def __init__(self, config: WatchdogConfig, period: float):
+        self.config = config.resolved(period)
+        self._forces: collections.deque[tuple[float, float]] = collections.deque()
+        self._filtered = 0.0
+        self._alpha = 1.0 - math.exp(-period / self.config.grip_filter)
+        self._misses = 0
+        self._faults = 0
+        self._last_read = -math.inf
+        self._last_send = -math.inf
+        self._read_failing = self._send_failing = False
+        self._sent: collections.deque[float] = collections.deque(maxlen=4096)
+
+    def note_read(self, now: float, ok: bool) -> None:
+        self._read_failing = not ok
+        if ok:
+            self._last_read = now
+
+    def note_send(self, now: float, ok: bool) -> None:
+        self._send_failing = not ok
+        if ok:
+            self._last_send = now
+            self._sent.append(now)
+
+    def note_cycle(self, missed: bool) -> None:
+        self._misses = self._misses + 1 if missed else 0
+
+    def note_controller(self, fault: bool) -> None:
+        self._faults = self._faults + 1 if fault else 0
+
+    def start(self, now: float) -> None:
+        """The clock of the comm-loss rule starts now (a connection just made)."""
+        self._last_read = self._last_send = now
+
+    def _newest_send_before(self, stamp: float) -> float:
+        """The newest successful send at or before `stamp` (-inf if none)."""
+        for sent in reversed(self._sent):
+            if sent <= stamp:
+                return sent
+        return -math.inf
+
+    def check(self, now: float, reading: Reading | None) -> list[tuple[str, str]]:
+        c = self.config
+        trips = []
+        for what, failing, since in (
+            ("read", self._read_failing, self._last_read),
+            ("send", self._send_failing, self._last_send),
+        ):
+            if failing and now - since > c.comm_timeout:
+                trips.append(("comm-loss", f"no successful {what} for {_ms(now - since)} "
+                              f"> {_ms(c.comm_timeout)}"))  # fmt: skip
+                break
+        if self._misses >= c.deadline_misses:
+            trips.append(("deadline", f"{self._misses} consecutive cycles past the deadline"))
+        if self._faults >= c.controller_faults:
+            trips.append(("controller-fault", f"{self._faults} consecutive faulted steps"))
+        if reading is None:
+            return trips
+        for sensor, bound in (
+            ("wrench", c.wrench_max_age), ("joints", c.joints_max_age), ("base", c.base_max_age),
+        ):  # fmt: skip
+            age = now - reading.stamps[sensor]
+            if not age <= bound:
+                trips.append((f"stale-{sensor}", f"{sensor} {_ms(age)} old > {_ms(bound)}"))
+        if not reading.finite():
+            trips.append(("non-finite", "a reading is NaN or infinite"))
+            return trips
+        force = float(np.linalg.norm(reading.wrench[:3]))
+        torque = float(np.linalg.norm(reading.wrench[3:]))
+        if force > c.force_limit or torque > c.torque_limit:
+            trips.append(("wrench-limit", f"|F| = {force:.1f} N (limit {c.force_limit:g}), "
+                          f"|tau| = {torque:.1f} N m (limit {c.torque_limit:g})"))  # fmt: skip
+        self._filtered += self._alpha * (force - self._filtered)
+        self._forces.append((now, self._filtered))
+        while self._forces and now - self._forces[0][0] > c.grip_window:
+            self._forces.popleft()
+        if self._filtered < c.grip_force_to and max(f for _, f in self._forces) > c.grip_force_from:
+            trips.append(("grip-lost", f"the pull fell to {self._filtered:.2f} N from above "
+                          f"{c.grip_force_from:g} N within {_ms(c.grip_window)}"))  # fmt: skip
+        # The drives' acknowledgement is judged at the reading's own sample time, against
+        # what had been sent by then: a loop that stalls is the deadline rule's business.
+        sampled = reading.stamps["joints"]
+        acknowledged = reading.command_stamp
+        if math.isnan(acknowledged):  # none applied yet: count from the first one sent
+            acknowledged = self._sent[0] if self._sent else math.inf
+        unacknowledged = self._newest_send_before(sampled) - acknowledged
+        if unacknowledged > c.command_ack_max_age:
+            trips.append(("command-ack", f"commands sent for {_ms(unacknowledged)} after the "
+                          f"last one applied > {_ms(c.command_ack_max_age)}"))  # fmt: skip
+        return trips
+
+
+def _ms(seconds: float) -> str:
+    return f"{1e3 * seconds:.1f} ms"
+
+
+RUNNING, RAMPING, LATCHED = "running", "ramping", "latched"
+
+
+class SafeStop:
+    """The ramp to zero after a trip, and the latch that holds zero until `reset`."""
+
+    def __init__(self, config: WatchdogConfig):
+        self.config = config
+        self.mode = RUNNING
+        self._from = Command.zero().vector()
+        self._start = 0.0
+        self.ramp_time = 0.0
+
+    def trip(self, now: float, last_sent: Command) -> None:
+        """Start the ramp from the last command sent (no-op when already stopping)."""
+        if self.mode != RUNNING:
+            return
+        u = np.nan_to_num(last_sent.vector(), nan=0.0, posinf=0.0, neginf=0.0)
+        deceleration = np.full(u.shape, self.config.joint_deceleration)
+        deceleration[:N_WHEELS] = self.config.wheel_deceleration
+        self.ramp_time = float(min(np.max(np.abs(u) / deceleration), self.config.ramp_time_max))
+        self._from, self._start = u, now
+        self.mode = RAMPING if self.ramp_time > 0 else LATCHED
+
+    def command(self, now: float) -> Command:
+        """What to send while stopping: the ramp, then zeros."""
+        if self.mode == RAMPING:
+            fraction = 1.0 - (now - self._start) / self.ramp_time
+            if fraction <= 0.0:
+                self.mode = LATCHED
+            else:
+                return Command.from_vector(fraction * self._from)
+        return Command.zero()
+
+    def reset(self) -> None:
+        self.mode = RUNNING

@@ -1,0 +1,375 @@
+"""The real-time runtime: watchdogs on the simulated robot in real time, the MCAP log
+(crash-safe), replay, the speed profile, and the hardware adapters' maths against MuJoCo."""
+
+from __future__ import annotations
+
+import argparse
+import dataclasses
+import json
+import math
+import re
+import signal
+import subprocess
+import sys
+import threading
+import time
+
+import jax.numpy as jnp
+import mujoco
+import numpy as np
+import pytest
+
+import jaxwbc
+from jaxwbc import export
+from jaxwbc.deploy import command as deploy_command
+from jaxwbc.deploy import faults as faults_lib
+from jaxwbc.deploy import mcap_log, mir, speed_profile, ur
+from jaxwbc.deploy import watchdog as watchdog_lib
+from jaxwbc.deploy.backend import ArtifactBackend, LiveBackend
+from jaxwbc.deploy.interface import Command, Reading
+from jaxwbc.deploy.loop import RealTimeLoop
+from jaxwbc.deploy.sim_robot import SimRobot
+from jaxwbc.sim import model as model_lib
+
+RATE = 200.0  # Hz: the tests' control rate (CI's two cores also run the simulation)
+PERIOD = 1.0 / RATE
+FAULT_AT, FAULT_FOR, RESET_AT, DURATION = 0.8, 0.6, 1.8, 2.4  # s
+# Every rule but the one a test is about is relaxed, so that what trips is the fault's
+# doing; the rule under test keeps its default threshold.
+RELAXED = watchdog_lib.WatchdogConfig(
+    wrench_max_age=1.0, joints_max_age=1.0, base_max_age=1.0, force_limit=1e4,
+    torque_limit=1e4, grip_force_from=1e4, command_ack_max_age=1.0, comm_timeout=1.0,
+    deadline_misses=10**6, controller_faults=10**6,
+)  # fmt: skip
+# The rules under test keep their defaults but for the sensor ages, set to 10 periods
+# (50 ms) rather than 3: a shared CI core's scheduling hiccups must not look like a fault.
+DEFAULTS = watchdog_lib.WatchdogConfig(
+    wrench_max_age=0.05, joints_max_age=0.05, base_max_age=0.05
+).resolved(PERIOD)
+# grip-loss is left out: on the simulated robot the plank's inertia in the sensed wrench
+# hides a release (jaxwbc/deploy/watchdog.py); its rule is tested on synthetic readings.
+REAL_TIME_KINDS = tuple(kind for kind in faults_lib.KINDS if kind != "grip-loss")
+ARMED = {
+    "stale-wrench": ("wrench_max_age",), "stale-base": ("base_max_age",),
+    "stale-joints": ("joints_max_age",), "non-finite": (),
+    "wrench-limit": ("force_limit", "torque_limit"),
+    "grip-lost": ("grip_force_from", "grip_force_to", "grip_window"),
+    "command-ack": ("command_ack_max_age",), "comm-loss": ("comm_timeout",),
+}  # fmt: skip
+# How long after the fault each rule may take: its own bound, then the cycle that sees it.
+BOUND = {
+    "stale-wrench": DEFAULTS.wrench_max_age, "stale-base": DEFAULTS.base_max_age,
+    "stale-joints": DEFAULTS.joints_max_age, "non-finite": 0.0, "wrench-limit": 0.0,
+    "grip-lost": DEFAULTS.grip_window, "command-ack": DEFAULTS.command_ack_max_age,
+    "comm-loss": DEFAULTS.comm_timeout,
+}  # fmt: skip
+SCHEDULING = 3 * PERIOD + 0.02  # s: a sensor sample's age, the cycle, a late wake-up
+
+
+@pytest.fixture(scope="module")
+def live():
+    return LiveBackend(jaxwbc.Params.default())
+
+
+def _run(backend, tmp_path, robot, config, duration=DURATION, reset_at=(RESET_AT,)):
+    """One real-time run against `robot`; (loop, summary, log topics)."""
+    path = tmp_path / "run.mcap"
+    log = mcap_log.McapLog(path, {"controller": backend.describe()})
+    loop = RealTimeLoop(robot, backend, rate=RATE, watchdog=config, log=log)
+
+    def reset_later():
+        while not hasattr(loop, "_t0"):
+            time.sleep(0.005)
+        for at in reset_at:
+            time.sleep(max(0.0, loop._t0 + at - time.perf_counter()))
+            loop.request_reset()
+
+    threading.Thread(target=reset_later, daemon=True).start()
+    summary = loop.run(duration)
+    return loop, summary, mcap_log.read(path)[1]
+
+
+def _commands(topics):
+    times = np.array([m["step"] * PERIOD for _, m in topics["/jaxwbc/command"]])
+    values = np.array([m["wheel_speeds"] + m["joint_speeds"] for _, m in topics["/jaxwbc/command"]])
+    return times, values
+
+
+@pytest.mark.parametrize("kind", REAL_TIME_KINDS)
+def test_each_fault_trips_its_rule_ramps_to_zero_and_latches_until_reset(live, tmp_path, kind):
+    rule = faults_lib.RULE[kind]
+    config = dataclasses.replace(RELAXED, **{f: getattr(DEFAULTS, f) for f in ARMED[rule]})
+    fault = faults_lib.Fault(kind, FAULT_AT, 0.02 if kind == "wrench-spike" else FAULT_FOR)
+    robot = SimRobot("shuttle", faults=(fault,), seed=3)
+    loop, summary, topics = _run(live, tmp_path, robot, config)
+
+    injected = robot.origin + FAULT_AT - loop._t0  # on the loop's clock
+    assert summary.trips, "nothing tripped"
+    first_time, first_rule, _ = summary.trips[0]
+    assert first_rule == rule, summary.trips
+    assert injected <= first_time <= injected + BOUND[rule] + SCHEDULING, (first_time, injected)
+
+    times, commands = _commands(topics)
+    assert np.isfinite(commands).all()  # nothing non-finite is ever sent
+    speed = np.max(np.abs(commands), axis=1)
+    tripped = times >= first_time + PERIOD
+    at_trip = speed[np.argmax(times >= first_time) - 1]
+    ramp = loop.safe_stop.config.ramp_time_max
+    bound = at_trip * np.clip(1 - (times - first_time - PERIOD) / ramp, 0, 1) + 1e-12
+    resets = [m["time"] for _, m in topics["/jaxwbc/event"] if m["kind"] == "reset"]
+    assert len(resets) == 1, topics["/jaxwbc/event"]
+    latched = tripped & (times < resets[0] - PERIOD)
+    assert (speed[latched] <= bound[latched]).all()  # a ramp down, never up
+    assert (speed[latched & (times > first_time + ramp + 2 * PERIOD)] == 0).all()  # latched
+    assert speed[times > resets[0] + 0.2].max() > 0  # the controller runs again
+
+
+def test_a_latched_stop_refuses_a_reset_while_its_rule_still_trips(live, tmp_path):
+    config = dataclasses.replace(RELAXED, wrench_max_age=DEFAULTS.wrench_max_age)
+    robot = SimRobot("shuttle", faults=(faults_lib.Fault("stale-wrench", 0.3),))
+    _, summary, topics = _run(live, tmp_path, robot, config, duration=1.2, reset_at=(0.8,))
+    kinds = [(m["kind"], m["rule"]) for _, m in topics["/jaxwbc/event"]]
+    assert ("reset-refused", "stale-wrench") in kinds and summary.resets == 0
+    _, commands = _commands(topics)
+    assert (commands[-int(0.3 * RATE) :] == 0).all()
+
+
+class _Slow:
+    """A backend that becomes slower than the period, or returns NaN, from `after` s on."""
+
+    def __init__(self, inner, after, nan=False):
+        self.inner, self.after, self.nan = inner, after, nan
+        self.params, self.robot = inner.params, inner.robot
+
+    def describe(self):
+        return self.inner.describe()
+
+    def step(self, obs, dt, reset):
+        command, info = self.inner.step(obs, dt, reset)
+        if obs.time >= self.after:
+            if self.nan:
+                return Command.from_vector(np.full(8, np.nan)), info
+            time.sleep(1.5 * PERIOD)
+        return command, info
+
+
+@pytest.mark.parametrize(("nan", "rule"), [(False, "deadline"), (True, "controller-fault")])
+def test_deadline_and_controller_fault_rules(live, tmp_path, nan, rule):
+    config = dataclasses.replace(RELAXED, deadline_misses=5, controller_faults=3)
+    backend = _Slow(live, after=0.5, nan=nan)
+    _, summary, topics = _run(backend, tmp_path, SimRobot("shuttle"), config, 1.2, ())
+    first_time, first_rule, _ = summary.trips[0]
+    assert first_rule == rule
+    # the 5 misses take 5 slow cycles (1.5 periods each); a NaN command trips at once
+    assert 0.5 <= first_time <= 0.5 + (0.0 if nan else 8 * PERIOD) + SCHEDULING
+    assert np.isfinite(_commands(topics)[1]).all()
+    assert summary.non_finite_sent == 0
+
+
+def test_kill_9_leaves_a_log_readable_to_within_a_second_of_the_kill(tmp_path):
+    path = tmp_path / "killed.mcap"
+    process = subprocess.Popen(
+        [sys.executable, "-m", "jaxwbc.cli", "run", "--duration", "120", "--rate", "100",
+         "--log", str(path), "--profile", "full"],
+        stdout=subprocess.PIPE, stderr=subprocess.DEVNULL, text=True,
+    )  # fmt: skip
+    try:
+        assert process.stdout.readline().startswith("run:")
+        deadline = time.monotonic() + 120
+        while time.monotonic() < deadline:  # the compile, then two seconds of steps
+            time.sleep(0.5)
+            try:
+                topics = mcap_log.read(path)[1]
+            except jaxwbc.UserError:
+                continue
+            steps = topics["/jaxwbc/command"]
+            if steps and steps[-1][1]["step"] > 200:
+                break
+        time.sleep(0.8)
+        process.send_signal(signal.SIGKILL)
+        killed = time.time_ns()
+        process.wait(timeout=10)
+    finally:
+        process.kill()
+    metadata, topics = mcap_log.read(path)
+    assert metadata["rate"] == 100.0
+    steps = np.array([m["step"] for _, m in topics["/jaxwbc/command"]])
+    assert steps[0] == 0 and (np.diff(steps) > 0).all()  # in order (a late cycle skips ahead)
+    assert len(steps) == len(topics["/jaxwbc/timing"])  # every step's messages, none cut
+    last = topics["/jaxwbc/command"][-1][0]
+    assert killed - 1e9 <= last <= killed
+
+
+@pytest.fixture(scope="module")
+def recorded_run(tmp_path_factory):
+    """A run of the exported artifact with a fault and a reset in it, and its log."""
+    folder = tmp_path_factory.mktemp("replay")
+    artifact = export.export_to_file(folder / "c.jaxwbc", jaxwbc.Params.default())
+    config = dataclasses.replace(RELAXED, wrench_max_age=DEFAULTS.wrench_max_age)
+    robot = SimRobot("shuttle", faults=(faults_lib.Fault("stale-wrench", 0.5, 0.2),), seed=5)
+    _, summary, _ = _run(ArtifactBackend(artifact), folder, robot, config, 1.6, (1.0,))
+    return folder / "run.mcap", summary
+
+
+def test_replay_reproduces_the_logged_commands_exactly(recorded_run, tmp_path, capsys):
+    path, summary = recorded_run
+    assert summary.resets == 1 and summary.trips  # the log holds a restart of the controller
+    replay = deploy_command.replay_command  # the CLI's handler (main would reconfigure XLA)
+    assert replay(argparse.Namespace(log=str(path), params=None, artifact=None)) == 0
+    last = capsys.readouterr().out.strip().splitlines()[-1]
+    match = re.fullmatch(r"max command difference: (\S+) rad/s over (\d+) steps", last)
+    assert match, last
+    assert float(match.group(1)) == 0.0
+    assert int(match.group(2)) == summary.controller_steps
+
+    other = jaxwbc.Params.default().replace(alpha_a=jnp.asarray(0.5), alpha_d=jnp.asarray(2.0))
+    params = tmp_path / "other.json"
+    params.write_text(json.dumps(jaxwbc.params_file.to_json(other)))
+    assert replay(argparse.Namespace(log=str(path), params=str(params), artifact=None)) == 0
+    last = capsys.readouterr().out.strip().splitlines()[-1]
+    assert float(re.search(r"difference: (\S+)", last).group(1)) > 1e-3
+
+
+def _reading(force: float, stamp: float) -> Reading:
+    return Reading(
+        wrench=np.array([force, 0, 0, 0, 0, 0.0]), base_pose=np.zeros(3), q_arm=np.zeros(6),
+        stamps=dict.fromkeys(("wrench", "base", "joints"), stamp), command_stamp=stamp,
+        obstacles=np.zeros((1, 3)), obstacle_velocities=np.zeros((1, 3)),
+        obstacle_mask=np.zeros(1, bool),
+    )  # fmt: skip
+
+
+@pytest.mark.parametrize(("fall_time", "trips"), [(0.0, True), (0.1, True), (0.6, False)])
+def test_grip_lost_rule_on_a_release_and_on_a_slow_stop(fall_time, trips):
+    """A steady 15 N pull that falls to zero in `fall_time` (linearly): a release trips
+    within the window, a person slowing to a stop over 0.6 s does not."""
+    period = 0.002
+    watchdog = watchdog_lib.Watchdog(watchdog_lib.WatchdogConfig(), period)
+    config = watchdog.config
+    tripped_at = None
+    for k in range(1000):
+        t = k * period
+        force = 15.0 * float(np.clip(1 - (t - 1.0) / fall_time, 0, 1)) if fall_time else (
+            15.0 if t < 1.0 else 0.0)  # fmt: skip
+        rules = [rule for rule, _ in watchdog.check(t, _reading(force, t))]
+        if "grip-lost" in rules and tripped_at is None:
+            tripped_at = t
+    assert (tripped_at is not None) == trips
+    if trips:  # the low-pass reaches grip_force_to after ln(15 / 2) time constants
+        delay = fall_time + config.grip_filter * math.log(15.0 / config.grip_force_to)
+        assert 1.0 < tripped_at <= 1.0 + delay + 2 * period
+
+
+def test_safe_stop_ramps_linearly_to_zero_in_the_closed_form_time():
+    config = watchdog_lib.WatchdogConfig(wheel_deceleration=10.0, joint_deceleration=2.0,
+                                         ramp_time_max=0.5)  # fmt: skip
+    stop = watchdog_lib.SafeStop(config)
+    last = Command(np.array([4.0, -2.0]), np.array([0.3, 0, 0, 0, 0, -0.1]))
+    stop.trip(1.0, last)
+    assert stop.ramp_time == pytest.approx(max(4.0 / 10.0, 0.3 / 2.0))  # the wheels bound it
+    for t in (1.0, 1.1, 1.3):
+        np.testing.assert_allclose(stop.command(t).vector(), last.vector() * (1 - (t - 1.0) / 0.4))
+    assert (stop.command(1.41).vector() == 0).all() and stop.mode == watchdog_lib.LATCHED
+    assert (stop.command(5.0).vector() == 0).all()  # latched until reset
+    fast = Command(np.array([40.0, 40.0]), np.zeros(6))
+    stop.reset()
+    stop.trip(0.0, fast)
+    assert stop.ramp_time == 0.5  # the bound on the ramp's time wins over the deceleration
+
+
+def test_watchdog_config_errors_name_the_field():
+    with pytest.raises(jaxwbc.ConfigError, match=r"watchdog.force_limt=1: unknown key"):
+        watchdog_lib.WatchdogConfig.from_dict({"force_limt": 1})
+    with pytest.raises(jaxwbc.ConfigError, match=r"watchdog.comm_timeout=-1: must be a finite"):
+        watchdog_lib.WatchdogConfig.from_dict({"comm_timeout": -1})
+    with pytest.raises(jaxwbc.ConfigError, match=r"--inject='stale@1'"):
+        faults_lib.parse("stale@1")
+    assert faults_lib.parse("comm-loss@1.5+0.25") == faults_lib.Fault("comm-loss", 1.5, 0.25)
+
+
+def test_speed_profile_lowers_the_box_and_the_guard_keeps_the_direction():
+    params, robot = jaxwbc.Params.default(), jaxwbc.Robot.mir100_ur10e()
+    profile = speed_profile.PROFILES["collaborative"]
+    limits = profile.limits(params, robot)
+    np.testing.assert_allclose(limits[:2], 0.6 / 0.0625)
+    np.testing.assert_allclose(limits[2:], 1.0)
+    np.testing.assert_allclose(profile.params(params, robot).get("joint_speed_max"), 1.0)
+    command = Command(np.array([19.2, 9.6]), np.array([0.5, 0, 0, 0, 0, 0]))
+    guarded, limited = speed_profile.guard(command, limits)
+    assert limited
+    np.testing.assert_allclose(guarded.vector(), command.vector() / 2)  # 19.2 is twice 9.6
+    assert speed_profile.guard(guarded, limits) == (guarded, False)
+
+
+def _mujoco_pose(base_pose, q_arm):
+    model = model_lib.load_model()
+    data = mujoco.MjData(model)
+    data.qpos[:3], data.qpos[3:9] = base_pose, q_arm
+    mujoco.mj_forward(model, data)
+    return model, data
+
+
+def test_ur_wrench_to_world_against_mujoco_frames():
+    robot = jaxwbc.Robot.mir100_ur10e()
+    rng = np.random.default_rng(0)
+    for _ in range(5):
+        base_pose = np.array([*rng.uniform(-2, 2, 2), rng.uniform(-np.pi, np.pi)])
+        q_arm = rng.uniform(-np.pi, np.pi, 6)
+        model, data = _mujoco_pose(base_pose, q_arm)
+        arm_base = data.xmat[model.body("arm_base").id].reshape(3, 3)
+        p_tool = data.site_xpos[model.site("tool").id]
+        R_flange = data.site_xmat[model.site("flange").id].reshape(3, 3)
+        tcp = np.array([0.0, 0.05, 0.12])  # a TCP set elsewhere than the grasp point
+        p_tcp = data.site_xpos[model.site("flange").id] + R_flange @ tcp
+        force, torque = rng.normal(0, 20, 3), rng.normal(0, 5, 3)  # world, about the tool
+        # what UR would report: arm-base frame, torque about its TCP
+        reading = np.concatenate(
+            [arm_base.T @ force, arm_base.T @ (torque + np.cross(p_tool - p_tcp, force))]
+        )
+        np.testing.assert_allclose(
+            ur.wrench_to_world(robot, base_pose, q_arm, reading, tcp),
+            np.concatenate([force, torque]), atol=1e-9,
+        )  # fmt: skip
+
+
+def test_mir_wheels_and_twist_against_mujoco_rigid_body_motion():
+    robot = jaxwbc.Robot.mir100_ur10e()
+    rng = np.random.default_rng(1)
+    half = float(robot.wheel_separation) / 2
+    for _ in range(5):
+        wheels = rng.uniform(-10, 10, 2)
+        v, omega = mir.twist_from_wheels(robot, wheels)
+        np.testing.assert_allclose(mir.wheels_from_twist(robot, v, omega), wheels, atol=1e-12)
+        heading = rng.uniform(-np.pi, np.pi)
+        model, data = _mujoco_pose([0.3, -0.2, heading], np.zeros(6))
+        data.qvel[:3] = [v * np.cos(heading), v * np.sin(heading), omega]
+        mujoco.mj_forward(model, data)
+        twist = np.zeros(6)  # MuJoCo's own velocity of the base body: [angular, linear]
+        mujoco.mj_objectVelocity(model, data, mujoco.mjtObj.mjOBJ_BODY, model.body("base").id,
+                                 twist, 0)  # fmt: skip
+        R = data.xmat[model.body("base").id].reshape(3, 3)
+        for side, wheel in ((+1, wheels[0]), (-1, wheels[1])):  # left wheel at +y
+            lever = R @ np.array([0.0, side * half, 0.0])
+            contact = twist[3:] + np.cross(twist[:3], lever)
+            speed = contact @ R[:, 0] / float(robot.wheel_radius)
+            assert speed == pytest.approx(wheel, abs=1e-9)
+
+
+def test_adapters_without_the_extra_say_how_to_install_it(monkeypatch):
+    monkeypatch.setitem(sys.modules, "rtde_control", None)  # as if ur_rtde were missing
+    with pytest.raises(jaxwbc.UserError, match=re.escape("pip install 'jaxwbc[robot]'")) as error:
+        ur.UrArm("192.0.2.1")
+    assert "\n" not in str(error.value)
+
+
+def test_mir_base_holds_the_last_pose_with_its_age():
+    sent = []
+    base = mir.MirBase(lambda v, w: sent.append((v, w)), axis_offset=0.1)
+    assert math.isinf(base.pose()[1])
+    base.update_pose(1.0, 2.0, np.pi / 2, stamp=5.0)
+    pose, stamp = base.pose()
+    np.testing.assert_allclose(pose, [1.0, 2.1, np.pi / 2], atol=1e-12)
+    assert stamp == 5.0
+    base.send([2.0, 4.0], stamp=6.0)
+    assert sent[-1] == pytest.approx((0.0625 * 3.0, 0.0625 * 2.0 / 0.4452))
+    assert base.command_stamp == 6.0
