@@ -113,7 +113,9 @@ def main(argv=None) -> int:
             [exported_value(f["name"]) for f in vectors["params"]["fields"]]
         ).astype(dtype)
         extra = (params,)
-    state = np.zeros(vectors["state"]["size"], dtype)  # stays on the device after step 0
+    # committed to the device from the start, as every later state is: an uncommitted
+    # first state would be a second jit cache entry (a second compile at step 1)
+    state = jax.device_put(np.zeros(vectors["state"]["size"], dtype), jax.devices()[0])
     recorded = {name.split(".")[1]: [] for name in outputs_wanted}
     states, latencies = [], []
     next_tick = time.perf_counter()
