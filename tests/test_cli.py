@@ -34,6 +34,7 @@ def _files(folder: Path) -> dict[str, Path]:
         "malformed.json": '{"alpha_a": 1.0,',
         "unknown.json": json.dumps({"alpha_b": 1.0}),
         "bad_params.json": json.dumps({"admittance": {"beta": 1.5}}),
+        "unknown_watchdog.toml": "[watchdog]\nforce_limt = 1\n",
     }
     paths = {}
     for name, text in texts.items():
@@ -51,6 +52,12 @@ def _files(folder: Path) -> dict[str, Path]:
 
 # (arguments, text the one line must contain); {name} is the path of a file above.
 CASES = [
+    (["run", "--inject", "stale@1"], "--inject='stale@1': must be KIND@SECONDS"),
+    (["run", "--robot", "nowhere"], "--robot='nowhere': must be 'sim' or MODULE:FUNCTION"),
+    (["run", "--artifact", "{truncated.jaxwbc}"], "truncated artifact"),
+    (["run", "--watchdog", "{unknown_watchdog.toml}"], "watchdog.force_limt=1: unknown key"),
+    (["replay", "{missing.mcap}"], "missing.mcap: cannot read the log"),
+    (["replay", "{malformed.json}"], "not a jaxwbc run log"),
     (["sweep", "{missing.toml}"], "missing.toml: no such sweep spec"),
     (["sweep", "{malformed.toml}"], "malformed.toml: not valid TOML"),
     (["sweep", "{bad_value.toml}"], "Params.beta=2.0: must be in (0, 1)"),
@@ -77,7 +84,7 @@ CASES = [
 def bad_inputs(tmp_path_factory):
     folder = tmp_path_factory.mktemp("inputs")
     paths = _files(folder)
-    for name in ("missing.toml", "missing.json", "no_such_dir"):
+    for name in ("missing.toml", "missing.json", "missing.mcap", "no_such_dir"):
         paths[name] = folder / name
     paths["out"] = folder / "tune-out"
     return paths

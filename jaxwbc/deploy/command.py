@@ -66,21 +66,29 @@ def add_parsers(add_command) -> None:
     replay.set_defaults(handler=replay_command)
 
 
-def _robot(args):
+def _check_robot(args) -> tuple:
+    """The parsed faults, after checking `--robot` and `--inject` (before anything heavy)."""
+    from jaxwbc.deploy import faults
+    from jaxwbc.errors import ConfigError
+
+    injected = tuple(faults.parse(text) for text in args.inject)
+    if args.robot != "sim":
+        if injected:
+            raise ConfigError("--inject", args.inject, "faults are injected into --robot sim only")
+        if not all(args.robot.partition(":")[::2]):
+            raise ConfigError("--robot", args.robot, "must be 'sim' or MODULE:FUNCTION")
+    return injected
+
+
+def _robot(args, injected):
     from jaxwbc.errors import ConfigError
 
     if args.robot == "sim":
-        from jaxwbc.deploy import faults
         from jaxwbc.deploy.sim_robot import SimRobot
 
-        injected = tuple(faults.parse(text) for text in args.inject)
         return SimRobot(args.scenario, latency=args.latency, jitter=args.jitter,
                         faults=injected, seed=args.seed)  # fmt: skip
-    if args.inject:
-        raise ConfigError("--inject", args.inject, "faults are injected into --robot sim only")
-    module_name, sep, function = args.robot.partition(":")
-    if not sep:
-        raise ConfigError("--robot", args.robot, "must be 'sim' or MODULE:FUNCTION")
+    module_name, _, function = args.robot.partition(":")
     import importlib
 
     try:
@@ -105,6 +113,7 @@ def run_command(args: argparse.Namespace) -> int:
     from jaxwbc.deploy.mcap_log import McapLog
     from jaxwbc.deploy.watchdog import WatchdogConfig
 
+    injected = _check_robot(args)
     profile = speed_profile.get(args.profile)
     watchdog = WatchdogConfig()
     if args.watchdog:
@@ -121,7 +130,7 @@ def run_command(args: argparse.Namespace) -> int:
     else:
         params = params_file.read(args.params) if args.params else Params.default()
         backend = backend_lib.LiveBackend(profile.params(params, robot_geometry), robot_geometry)
-    robot = _robot(args)
+    robot = _robot(args, injected)
     loop = RealTimeLoop(robot, backend, rate=args.rate, watchdog=watchdog, profile=profile,
                         pin=args.pin)  # fmt: skip
     metadata = {
