@@ -122,6 +122,10 @@ def test_each_fault_trips_its_rule_ramps_to_zero_and_latches_until_reset(live, t
     assert (speed[latched] <= bound[latched]).all()  # a ramp down, never up
     assert (speed[latched & (times > first_time + ramp + 2 * PERIOD)] == 0).all()  # latched
     assert speed[times > resets[0] + 0.2].max() > 0  # the controller runs again
+    stops = [m["time"] for _, m in topics["/jaxwbc/event"] if m["kind"] == "stop"]
+    assert len(stops) == 1 and speed[-1] == 0  # the end of the run is a ramp too
+    ending = times >= stops[0] - PERIOD / 2
+    assert (np.diff(speed[ending]) <= 1e-12).all()
 
 
 def test_a_latched_stop_refuses_a_reset_while_its_rule_still_trips(live, tmp_path):

@@ -112,7 +112,8 @@ class RealTimeLoop:
     # ------------------------------------------------------------------------------
 
     def run(self, duration: float | None = None) -> RunSummary:
-        """Run until `duration` s have passed, `request_stop`, or Ctrl-C; then stop safely."""
+        """Run until `duration` s have passed or `request_stop` (Ctrl-C, SIGTERM in `jaxwbc
+        run`); then ramp to zero as after a trip, and stop the robot."""
         if self.pin is not None:
             os.sched_setaffinity(threading.get_native_id(), {self.pin})
         switch = sys.getswitchinterval()
@@ -133,9 +134,21 @@ class RealTimeLoop:
         )
         k = 0
         try:
-            while not self._stop_requested.is_set():
+            ending = None  # when the end began: the ramp to zero, as after a trip
+            while True:
                 due = self._t0 + k * self.period
-                if duration is not None and due - self._t0 >= duration:
+                if ending is None and (
+                    self._stop_requested.is_set()
+                    or (duration is not None and due - self._t0 >= duration)
+                ):
+                    ending = due
+                    if self.safe_stop.mode == watchdog_lib.RUNNING:
+                        self.safe_stop.trip(due, self._last_sent)
+                        self._event(due, "stop", "", "the end of the run: ramping to zero")
+                if ending is not None and (
+                    self.safe_stop.mode == watchdog_lib.LATCHED
+                    or due - ending > self.safe_stop.config.ramp_time_max + self.period
+                ):
                     break
                 delay = due - time.perf_counter()
                 if delay > 0:

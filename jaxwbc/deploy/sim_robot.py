@@ -161,7 +161,6 @@ class SimRobot:
         self.epoch = float("nan")  # perf_counter s of the start of the physics
         self.origin = float("inf")  # perf_counter s of the first command: the scenario's t = 0
         self._operator_ticks = 0
-        self.hand_forces: collections.deque = collections.deque(maxlen=HISTORY)
         self.physics_steps = 0
         self.late_steps = 0  # physics steps that started more than one timestep late
 
@@ -273,14 +272,12 @@ class SimRobot:
         outputs, carry = self._step(self._operator, self._start_point, self._carry, inputs)
         outputs = np.asarray(outputs)
         n = _BASE + N_JOINTS
-        force, ctrl, wrench, xfrc = (
-            outputs[:3], outputs[3 : 3 + n], outputs[3 + n : 9 + n], outputs[9 + n :],
-        )  # fmt: skip
+        ctrl, wrench, xfrc = outputs[3 : 3 + n], outputs[3 + n : 9 + n], outputs[9 + n :]
         if warmup:
             return
         relative = now - self.origin
         if relative < 0:  # the scenario has not begun: nobody pulls yet
-            force, xfrc, carry = np.zeros(3), np.zeros(6), self._carry
+            xfrc, carry = np.zeros(6), self._carry
         else:
             self._operator_ticks += 1
         wrench = wrench.copy()
@@ -289,7 +286,7 @@ class SimRobot:
         if self._active_at("wrench-spike", relative):
             wrench[0] += faults_lib.SPIKE_FORCE
         if self._active_at("grip-loss", relative):
-            force, xfrc = np.zeros(3), np.zeros(6)  # the person has let go
+            xfrc = np.zeros(6)  # the person has let go
         sample = _Sample(
             stamp=now, wrench=wrench, base_pose=data.qpos[:_BASE].copy(),
             q_arm=data.qpos[_BASE : _BASE + N_JOINTS].copy(),
@@ -306,7 +303,6 @@ class SimRobot:
                     setattr(sample, field, getattr(previous, field))
                     sample.stamps[sensor] = previous.stamps[sensor]
             self._history.append(sample)
-        self.hand_forces.append((now, np.asarray(force)))
         self._carry = carry
         data.ctrl[:] = ctrl
         data.xfrc_applied[self._plank] = xfrc
