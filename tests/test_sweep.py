@@ -13,7 +13,7 @@ from pathlib import Path
 import numpy as np
 import pytest
 
-from jaxwbc import ConfigError, testing
+from jaxwbc import ConfigError, files, tables, testing
 from jaxwbc.sweep import run as run_lib
 from jaxwbc.sweep import spec as spec_lib
 
@@ -168,12 +168,12 @@ def test_a_2d_grid_sweep_writes_a_heat_map(tmp_path):
 
 def test_shipped_specs_load_and_the_shuttle_one_is_the_default():
     folder = Path(__file__).resolve().parents[1] / "sweeps"
-    specs = {  # tune_*.toml are tuning specs (tests/test_tune.py)
+    specs = {  # the tuning specs are tests/test_tune.py's
         path.stem: spec_lib.load(path)
         for path in folder.glob("*.toml")
-        if not path.stem.startswith("tune_")
+        if tables.kind_of(files.read_toml(path)) != "tune"
     }
-    assert {"paper_gains", "shuttle_gains", "workspace_grid"} <= set(specs)
+    assert {"paper_gains", "shuttle_gains", "workspace_grid", "tune_shuttle_sweep"} <= set(specs)
     assert specs["shuttle_gains"].to_json() == spec_lib.load(None).to_json()
     assert specs["workspace_grid"].settings == 32
 

@@ -3,6 +3,9 @@ settings by construction, and resuming an interrupted tuning to the same result.
 
 from __future__ import annotations
 
+import csv
+import math
+
 import jax
 import jax.numpy as jnp
 import numpy as np
@@ -93,8 +96,8 @@ def test_bad_tuning_specs_name_the_key(data, key):
         tune_lib.from_dict(data)
 
 
-def test_an_interrupted_tuning_resumes_to_the_same_gains(tmp_path, monkeypatch):
-    whole = tune_lib.tune(SPEC, tmp_path / "whole", progress=False)
+def test_an_interrupted_tuning_resumes_to_the_same_gains(tmp_path, monkeypatch, swept):
+    whole = tune_lib.tune(SPEC, tmp_path / "whole", sweep=swept, progress=False)
     assert whole["loss"][-1] < whole["loss"][0]  # it does descend
     saves = []
     original = tune_lib._save_checkpoint
@@ -113,15 +116,24 @@ def test_an_interrupted_tuning_resumes_to_the_same_gains(tmp_path, monkeypatch):
     np.testing.assert_allclose(resumed["loss"], whole["loss"], rtol=1e-12)
     for name in SPEC.tune:
         np.testing.assert_allclose(resumed["tuned"][name], whole["tuned"][name], rtol=1e-12)
-    assert set(whole["held_out"]) == {"paper_defaults", "tuned"}
+    assert set(whole["held_out"]) == {"paper_defaults", "best_sweep", "tuned"}
+    assert whole["best_sweep"] == tune_lib.best_sweep(SPEC, swept)[1]
     assert (tmp_path / "whole" / "tuned_params.json").exists()
 
 
-def test_the_shipped_tuning_spec_loads():
+def test_the_shipped_tuning_specs_load_and_the_example_sweep_matches_its_runs():
     from pathlib import Path
 
-    spec = tune_lib.load(Path(__file__).resolve().parents[1] / "sweeps" / "tune_effort.toml")
+    from jaxwbc.sweep import spec as spec_lib
+
+    sweeps = Path(__file__).resolve().parents[1] / "sweeps"
+    spec = tune_lib.load(sweeps / "tune_effort.toml")
     assert spec.tune == GAINS and spec.steps == 30 and dict(spec.weights)["tracking"] == 10.0
+    shuttle = tune_lib.load(sweeps / "tune_shuttle.toml")
+    sweep = spec_lib.load(sweeps / "tune_shuttle_sweep.toml")
+    ours = tune_lib._runs(shuttle.scenario, shuttle.duration, shuttle.plant)
+    assert tune_lib._runs(sweep.scenario, sweep.duration, sweep.plant) == ours
+    assert tuple(axis.field for axis in sweep.axes) == shuttle.tune and not sweep.fixed
 
 
 GOAL_CARRY = SHORT_CARRY.replace("[operator]", '[operator]\nmodel = "goal_directed"').replace(
@@ -174,3 +186,76 @@ def test_a_population_descends_each_start_on_its_own():
         tune_lib.from_dict({"loss": {"comfort": 1.0}})
     with pytest.raises(ConfigError, match=r"start\.beta\.high"):
         tune_lib.from_dict({"population": 4, "start": {"beta": {"low": 0.5, "high": 0.2}}})
+
+
+@pytest.fixture(scope="module")
+def swept(tmp_path_factory):
+    """A finished sweep of SPEC's runs (the straight carry for 1.2 s), 8 settings."""
+    from jaxwbc import testing
+    from jaxwbc.sweep import run as run_lib
+    from jaxwbc.sweep import spec as spec_lib
+
+    text = testing.small_sweep_spec(duration=SPEC.duration, settings=8, chunk=4)
+    out = tmp_path_factory.mktemp("sweep")
+    run_lib.run(spec_lib.loads(text), out, progress=False)
+    return out
+
+
+def _softplus(x: float) -> float:
+    return max(x, 0.0) + math.log1p(math.exp(-abs(x)))
+
+
+def test_the_best_sweep_setting_is_the_one_of_least_tuning_loss(swept):
+    """Recompute the loss of every results.csv row by hand (the module docstring's sum,
+    plain Python) and check that `best_sweep` picks its minimum, not the least effort."""
+    from jaxwbc import Params
+
+    weights = {"effort": 0.5, "tracking": 10.0, "tank": 10.0, "violation": 1e3, "faults": 1.0,
+               "tank_margin": 0.5}  # fmt: skip
+    terms = {"jerk_rms": 100.0, "braking_impulse": 3.0, "completion_time": 0.01}
+    spec = tune_lib.from_dict({"scenario": "straight", "duration": SPEC.duration,
+                               "weights": weights, "loss": terms})  # fmt: skip
+    with open(swept / "results.csv", newline="") as f:
+        rows = list(csv.DictReader(f))
+    eps = float(Params.default().tank.energy_min)  # the sweep does not vary it
+    margin = weights["tank_margin"]
+
+    def by_hand(row):
+        value = lambda name: float(row[name])  # noqa: E731
+        loss = (weights["effort"] * value("effort_mean")
+                + weights["tracking"] * value("tracking_error_rms")
+                + weights["tank"] * _softplus((eps + margin - value("tank_min")) / margin)
+                + weights["violation"] * sum(value(f"violation_{b}") for b in
+                                             ("safety", "inner_cylinder", "outer_cylinder",
+                                              "joint_limits"))
+                + weights["faults"] * value("qp_faults"))  # fmt: skip
+        for name, weight in terms.items():  # a run that did not finish: its duration
+            loss += weight * (value(name) if math.isfinite(value(name)) else SPEC.duration)
+        return loss
+
+    losses = [by_hand(row) for row in rows]
+    pick = int(np.argmin(losses))
+    params, record = tune_lib.best_sweep(spec, swept)
+    assert record["setting"] == pick and record["settings"] == len(rows) == 8
+    np.testing.assert_allclose(record["loss"], losses[pick], rtol=1e-12)
+    for name in ("alpha_a", "eta"):
+        np.testing.assert_allclose(float(params.get(name)), float(rows[pick][name]), rtol=1e-12)
+        assert record[name] == float(params.get(name))
+    assert float(params.get("tank_energy_init")) == 2.0  # the sweep's [fixed] too
+    effort = [float(row["effort_mean"]) for row in rows]
+    assert pick != int(np.argmin(effort))  # the old ranking (least effort) differs here
+
+
+@pytest.mark.parametrize(
+    ("change", "theirs", "ours"),
+    [({"duration": 2.0}, "for 1.2 s", "for 2 s"),
+     ({"scenario": "shuttle"}, "'straight'", "'shuttle'"),
+     ({"plant": "mjx"}, "kinematic plant", "mjx plant")],
+)  # fmt: skip
+def test_a_sweep_of_other_runs_is_refused_naming_both(swept, change, theirs, ours):
+    spec = tune_lib.from_dict({"scenario": "straight", "duration": SPEC.duration} | change)
+    with pytest.raises(ConfigError, match="--sweep") as raised:
+        tune_lib.best_sweep(spec, swept)
+    message = str(raised.value)
+    assert "\n" not in message
+    assert message.index(theirs) < message.index("the tuning spec runs") < message.index(ours)

@@ -288,21 +288,26 @@ def markdown(report: dict, spec: dict) -> str:
              f"mean with a paired bootstrap 95% CI.", ""]  # fmt: skip
     for scenario, metrics in report.items():
         names = list(next(iter(metrics.values()))["mean"])
-        headline = "variable" if "variable" in names else next(n for n in names if n != "fixed")
+        compared = [n for n in names if n != "fixed"]  # one ratio column each
         lines += [f"### {scenario}", "",
-                  "| metric | " + " | ".join(names) + f" | {headline} / fixed [95% CI] | n |",
-                  "|---|" + "---:|" * (len(names) + 2)]  # fmt: skip
+                  "| metric | " + " | ".join(names) + " | "
+                  + " | ".join(f"{n} / fixed [95% CI]" for n in compared) + " | n |",
+                  "|---|" + "---:|" * (len(names) + len(compared) + 1)]  # fmt: skip
         for metric in REPORTED:
             if metric not in metrics:
                 continue
             entry = metrics[metric]
             means = " | ".join(_cell(entry["mean"][n]) for n in names)
-            r = entry["ratio"]
-            ratio = (f"{r['point']:.3f} [{r['ci_low']:.3f}, {r['ci_high']:.3f}]"
-                     if np.isfinite(r["point"]) else "n/a")  # fmt: skip
-            lines.append(f"| {metric} | {means} | {ratio} | {entry['n']} |")
+            ratios = " | ".join(_ratio_cell(entry["ratios"][n]) for n in compared)
+            lines.append(f"| {metric} | {means} | {ratios} | {entry['n']} |")
         lines.append("")
     return "\n".join(lines)
+
+
+def _ratio_cell(r: dict) -> str:
+    if not np.isfinite(r["point"]):
+        return "n/a"
+    return f"{r['point']:.3f} [{r['ci_low']:.3f}, {r['ci_high']:.3f}]"
 
 
 def _cell(value) -> str:

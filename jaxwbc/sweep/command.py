@@ -46,7 +46,8 @@ def add_tune_parser(add_command) -> None:
     parser.add_argument("--resume", action="store_true",
                         help="continue the tuning checkpointed in --out")  # fmt: skip
     parser.add_argument("--sweep", metavar="DIR", default=None,
-                        help="a finished sweep on the same scenario to compare with")  # fmt: skip
+                        help="a finished sweep of the same scenario, duration and plant: "
+                        "its setting of least loss (this spec's) is compared")  # fmt: skip
     parser.add_argument("--no-progress", action="store_true", help="no progress bar")
     parser.set_defaults(handler=run_tune)
 
@@ -62,6 +63,10 @@ def run_tune(args: argparse.Namespace) -> int:
         spec, args.out, resume=args.resume, sweep=args.sweep, progress=not args.no_progress
     )
     print(f"loss {report['loss'][0]:.4g} -> {report['loss'][-1]:.4g} over {spec.steps} steps")
+    if "best_sweep" in report:
+        best = report["best_sweep"]
+        print(f"best sweep setting {best['setting']} of {best['settings']}: loss "
+              f"{best['loss']:.4g}")  # fmt: skip
     print("tuned:", ", ".join(f"{k}={v:.4g}" for k, v in report["tuned"].items()))
     for name, metrics in report["held_out"].items():
         effort, tank = metrics["effort_mean"], metrics["tank_min"]

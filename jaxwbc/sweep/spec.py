@@ -111,6 +111,16 @@ class Spec:
         """Canonical text of the spec: what `--resume` compares."""
         return json.dumps(dataclasses.asdict(self), sort_keys=True)
 
+    @classmethod
+    def from_json(cls, text: str, source: str = "spec.json") -> Spec:
+        """The spec of `to_json`'s text (a sweep directory's spec.json)."""
+        data = files.parse_json(text, source)
+        axes = tuple(
+            Axis(**{**axis, "values": None if axis["values"] is None else tuple(axis["values"])})
+            for axis in data.pop("axes")
+        )
+        return cls(**data, axes=axes)
+
     def design_points(self) -> dict[str, np.ndarray]:
         """{field: (settings,) values} of every varied field."""
         d = len(self.axes)

@@ -6,13 +6,16 @@ scenario, of
     w_effort effort_mean + w_tracking tracking_error_rms
     + w_tank softplus((eps + tank_margin - tank_min) / tank_margin)   (tank depletion)
     + w_violation (sum of the worst CBF violations)                    (slack use)
-    + w_faults qp_faults,
+    + w_faults qp_faults
+    + sum over the spec's [loss] table of weight x metric (a time metric of a run that
+      did not finish counts the whole duration),
 
-differentiated through the QP's implicit gradient and rematerialised per control step
-(`jax.checkpoint`), so memory stays bounded for 20-30 s rollouts. (`qp_faults` is a
-count: its gradient is zero; it only shows in the value.) Every optimiser step stays
-valid by construction: beta = sigmoid(z), every other tuned gain = softplus(z), and when
-both radii are tuned, R2 = R1 + softplus(z), so R1 < R2.
+(`loss_of_metrics`, the one definition: the descent and the ranking of a sweep by
+`--sweep DIR` both use it), differentiated through the QP's implicit gradient and
+rematerialised per control step (`jax.checkpoint`), so memory stays bounded for 20-30 s
+rollouts. (`qp_faults` is a count: its gradient is zero; it only shows in the value.)
+Every optimiser step stays valid by construction: beta = sigmoid(z), every other tuned
+gain = softplus(z), and when both radii are tuned, R2 = R1 + softplus(z), so R1 < R2.
 
 Spec (TOML), every key optional but `tune`:
 
@@ -33,19 +36,27 @@ Spec (TOML), every key optional but `tune`:
     violation = 1e3
     faults = 1.0
     tank_margin = 0.5          # J
+    [loss]                     # extra terms: any scalar Metrics field and its weight
+    effort_impulse = 0.1
+    population = 1             # starts descended at once (Halton over [start.FIELD])
+    evaluation_draws = 0       # held-out draws of the final paired evaluation
 
 Output directory: checkpoint.npz (z, optimiser state, step, loss history, written
 atomically after every step; `--resume` continues from it), tuned_params.json (loadable
-by `jaxwbc export --params`), report.json (loss curve, tuned gains, held-out metrics of
-the paper defaults, the best sweep setting if `--sweep DIR` is given, and the tuned
-gains) and loss.png.
+by `jaxwbc export --params`), report.json (loss curve, tuned gains, the population's
+spread, held-out metrics of the paper defaults, the best sweep setting if `--sweep DIR`
+is given (the sweep's setting of least loss, `best_sweep`), and the tuned gains),
+loss.png, and with `evaluation_draws` evaluation/ (`jaxwbc evaluate`'s files).
 """
 
 from __future__ import annotations
 
+import csv
 import dataclasses
 import functools
+import io
 import json
+from collections.abc import Mapping
 from pathlib import Path
 
 import numpy as np
@@ -214,50 +225,76 @@ def from_unconstrained(spec: TuneSpec, z, params):
 # --- loss ----------------------------------------------------------------------------
 
 
+def loss_of_metrics(spec: TuneSpec, metrics: Mapping, energy_min, duration):
+    """The loss of runs from their metrics: the module docstring's sum plus the spec's
+    `[loss]` terms. The one definition of the loss: the descent applies it to a rollout's
+    `Metrics` (traced), `best_sweep` to a sweep's results.csv columns (elementwise).
+
+    Args:
+        spec: the tuning spec (its `weights` and `loss`).
+        metrics: {Metrics field: value}, each a scalar or a (settings,) column.
+        energy_min: J, the tank's floor eps, broadcastable to the metrics.
+        duration: s, what a time metric of a run that did not finish (inf) counts.
+
+    Returns:
+        The loss, shaped as the metrics.
+    """
+    import jax
+    import jax.numpy as jnp
+
+    w = dict(spec.weights)
+    get = lambda name: jnp.asarray(metrics[name])  # noqa: E731
+    dtype = get("effort_mean").dtype
+    violation = sum(get(f"violation_{barrier}") for barrier in
+                    ("safety", "inner_cylinder", "outer_cylinder", "joint_limits"))  # fmt: skip
+    margin = w["tank_margin"]
+    depletion = jax.nn.softplus((energy_min + margin - get("tank_min")) / margin)
+    loss = (w["effort"] * get("effort_mean") + w["tracking"] * get("tracking_error_rms")
+            + w["tank"] * depletion + w["violation"] * violation
+            + w["faults"] * get("qp_faults").astype(dtype))  # fmt: skip
+    for name, weight in spec.loss:
+        value = get(name).astype(dtype)
+        # not finished (inf) counts as the whole run; a never-entered stop as 0
+        value = jnp.where(jnp.isfinite(value), value, duration)
+        loss = loss + weight * value
+    return loss
+
+
 def make_loss(spec: TuneSpec):
-    """loss(z, keys) -> (scalar, metrics): the mean loss over the keys' operators."""
+    """(loss(z, keys), loss_of_params(params, keys), paper defaults): each returns
+    (the mean loss over the keys' operators, their metrics)."""
     import jax
     import jax.numpy as jnp
 
     from jaxwbc.control.controller import Params
     from jaxwbc.sim import loop
+
+    scenario, plant = _scenario_and_plant(spec)
+    base = Params.default()
+
+    def one(params, key):
+        metrics = loop.rollout(scenario, params, plant, key, checkpoint=True)[0]
+        loss = loss_of_metrics(spec, metrics._asdict(), params.tank.energy_min, scenario.duration)
+        return loss, metrics
+
+    def loss_of_params(params, keys):
+        losses, metrics = jax.vmap(lambda key: one(params, key))(keys)
+        return jnp.mean(losses), metrics
+
+    def loss(z, keys):
+        return loss_of_params(from_unconstrained(spec, z, base), keys)
+
+    return loss, loss_of_params, base
+
+
+def _scenario_and_plant(spec: TuneSpec):
     from jaxwbc.sim import scenario as scenario_lib
     from jaxwbc.sim.plant import make_plant
 
     scenario = scenario_lib.load(spec.scenario)
     if spec.duration is not None:
         scenario = scenario.replace(duration=spec.duration)
-    plant = make_plant(spec.plant)
-    base = Params.default()
-    w = dict(spec.weights)
-
-    def one(params, key):
-        metrics = loop.rollout(scenario, params, plant, key, checkpoint=True)[0]
-        violation = (
-            metrics.violation_safety
-            + metrics.violation_inner_cylinder
-            + metrics.violation_outer_cylinder
-            + metrics.violation_joint_limits
-        )
-        depletion = jax.nn.softplus(
-            (params.tank.energy_min + w["tank_margin"] - metrics.tank_min) / w["tank_margin"]
-        )
-        loss = (w["effort"] * metrics.effort_mean + w["tracking"] * metrics.tracking_error_rms
-                + w["tank"] * depletion + w["violation"] * violation
-                + w["faults"] * metrics.qp_faults.astype(depletion.dtype))  # fmt: skip
-        for name, weight in spec.loss:
-            value = getattr(metrics, name).astype(depletion.dtype)
-            # not finished (inf) counts as the whole run; a never-entered stop as 0
-            value = jnp.where(jnp.isfinite(value), value, scenario.duration)
-            loss = loss + weight * value
-        return loss, metrics
-
-    def loss(z, keys):
-        params = from_unconstrained(spec, z, base)
-        losses, metrics = jax.vmap(lambda key: one(params, key))(keys)
-        return jnp.mean(losses), metrics
-
-    return loss, base, scenario, plant
+    return scenario, make_plant(spec.plant)
 
 
 def _keys(spec: TuneSpec, purpose: int, index: int, count: int):
@@ -289,7 +326,7 @@ def _compiled(spec: TuneSpec):
     """(loss, base params, jitted update, optimizer): one compile per spec and process."""
     import jax
 
-    loss_fn, base, _, _ = make_loss(spec)
+    loss_fn, _, base = make_loss(spec)
     optimizer = _optimizer(spec)
 
     def one(z, opt_state, keys):
@@ -316,10 +353,10 @@ def tune(
     from tqdm import tqdm
 
     out = Path(out)
-    best_sweep = None if sweep is None else best_sweep_params(sweep)
+    swept = None if sweep is None else best_sweep(spec, sweep)
     out.mkdir(parents=True, exist_ok=True)
     provenance.record(out, "tune", spec_text=spec.to_json(), devices=len(jax.devices()))
-    loss_fn, base, update, optimizer = _compiled(spec)
+    _, base, update, optimizer = _compiled(spec)
     z = jnp.asarray(population_starts(spec, base))
     opt_state = jax.vmap(optimizer.init)(z)
     step, history = 0, []
@@ -364,46 +401,89 @@ def tune(
                            "median": float(np.median([float(o.get(n)) for o in optima])),
                            "max": float(max(o.get(n) for o in optima))} for n in spec.tune},
         }  # fmt: skip
-    report["held_out"] = _held_out(spec, loss_fn, base, tuned, best_sweep)
+    candidates = {"paper_defaults": base}
+    if swept is not None:
+        candidates["best_sweep"] = swept[0]
+        report["best_sweep"] = swept[1]
+    candidates["tuned"] = tuned
+    report["held_out"] = _held_out(spec, make_loss(spec)[1], candidates)
     if spec.evaluation_draws:
-        report["evaluation"] = _evaluation(spec, out, base, tuned, best_sweep)
+        report["evaluation"] = _evaluation(spec, out, candidates)
     files.atomic_write(out / "report.json", json.dumps(report, indent=1))
     _plot_loss(out / "loss.png", history)
     return report
 
 
-def best_sweep_params(sweep: str | Path):
-    """The paper defaults with a finished sweep's best `effort_mean` setting (validated).
+def best_sweep(spec: TuneSpec, sweep: str | Path):
+    """(Params, record) of the finished sweep's setting that minimises `spec`'s loss.
 
-    Read before the first optimiser step, so a wrong `--sweep DIR` fails at once.
+    The loss is `loss_of_metrics` on the sweep's results.csv columns, so the sweep is
+    ranked by what the tuning minimises. A sweep's metrics are means over its
+    randomisations (one: the nominal operator), so with more than one the sweep's value
+    is the loss of the mean metrics: the same as the mean loss for the linear terms, not
+    for the tank penalty or a run that did not finish. The sweep must have run the same
+    scenario, duration and plant as `spec` (else `ConfigError` naming both). Read before
+    the first optimiser step, so a wrong `--sweep DIR` fails at once.
     """
-    from jaxwbc.control.controller import Params
-
-    path = Path(sweep) / "summary.json"
-    summary = files.read_json(path, "sweep summary (is --sweep a finished sweep directory?)")
-    try:
-        best = summary["best"]["effort_mean"]
-    except (KeyError, TypeError):
-        raise ConfigError(
-            "--sweep", str(sweep), "a sweep summary with a best effort_mean"
-        ) from None
-    fields = {k: v for k, v in best.items() if k not in ("setting", "value")}
-    return Params.default(**fields)
-
-
-def _held_out(spec: TuneSpec, loss_fn, base, tuned, best_sweep) -> dict:
-    """Metrics on operator draws never used in training: defaults, best sweep, tuned."""
     import jax
-    import jax.numpy as jnp
 
-    candidates = {"paper_defaults": base, "tuned": tuned}
-    if best_sweep is not None:
-        candidates["best_sweep"] = best_sweep
+    from jaxwbc.sweep import spec as sweep_spec_lib
+
+    folder = Path(sweep)
+    text = files.read_text(folder / "spec.json", "sweep spec (is --sweep a sweep directory?)")
+    swept = sweep_spec_lib.Spec.from_json(text)
+    theirs = _runs(swept.scenario, swept.duration, swept.plant)
+    ours = _runs(spec.scenario, spec.duration, spec.plant)
+    if theirs != ours:
+        raise ConfigError(
+            "--sweep",
+            str(sweep),
+            f"the sweep ran {theirs}, the tuning spec runs {ours}; rank a sweep of the same runs",
+        )
+    columns = _read_columns(folder / "results.csv", swept.settings)
+    batch = sweep_spec_lib.batch_params(swept)
+    eps, duration = np.asarray(batch.tank.energy_min), _duration(spec.scenario, spec.duration)
+    losses = np.asarray(loss_of_metrics(spec, columns, eps, duration))
+    if not np.isfinite(losses).any():
+        raise ConfigError("--sweep", str(sweep), "no setting with a finite loss")
+    pick = int(np.nanargmin(np.where(np.isfinite(losses), losses, np.nan)))
+    params = jax.tree.map(lambda x: x[pick], batch)
+    record = {"directory": str(sweep), "settings": swept.settings, "setting": pick,
+              "loss": float(losses[pick]),
+              **{axis.field: float(params.get(axis.field)) for axis in swept.axes}}  # fmt: skip
+    return params, record
+
+
+def _duration(scenario: str, duration: float | None) -> float:
+    """s: a spec's duration, or its scenario's when the spec does not override it."""
+    from jaxwbc.sim import scenario as scenario_lib
+
+    return float(scenario_lib.load(scenario).duration if duration is None else duration)
+
+
+def _runs(scenario: str, duration: float | None, plant: str) -> str:
+    """What a spec simulates, in words: the scenario, its duration (s), the plant."""
+    return f"scenario {scenario!r} for {_duration(scenario, duration):g} s on the {plant} plant"
+
+
+def _read_columns(path: Path, settings: int) -> dict[str, np.ndarray]:
+    """{column: (settings,) float64} of a finished sweep's results.csv."""
+    rows = list(csv.DictReader(io.StringIO(files.read_text(path, "sweep results"))))
+    if len(rows) != settings:
+        raise ConfigError("--sweep", str(path.parent), f"{len(rows)} of {settings} settings: "
+                          "finish it first (jaxwbc sweep --resume)")  # fmt: skip
+    return {name: np.array([float(row[name]) for row in rows]) for name in rows[0]}
+
+
+def _held_out(spec: TuneSpec, loss_of_params, candidates: dict) -> dict:
+    """Loss and mean metrics of each {name: Params} on draws never used in training."""
+    import jax
+
     keys = _keys(spec, 1, 0, spec.held_out)
-    evaluate = jax.jit(lambda z: loss_fn(z, keys))
+    evaluate = jax.jit(lambda params: loss_of_params(params, keys))
     result = {}
     for name, params in candidates.items():
-        loss, metrics = evaluate(jnp.asarray(to_unconstrained(spec, params)))
+        loss, metrics = evaluate(params)
         result[name] = {"loss": float(loss)} | {
             field: float(np.mean(value)) for field, value in metrics._asdict().items()
             if np.ndim(value) == 1
@@ -411,15 +491,11 @@ def _held_out(spec: TuneSpec, loss_fn, base, tuned, best_sweep) -> dict:
     return result
 
 
-def _evaluation(spec: TuneSpec, out: Path, base, tuned, best_sweep) -> dict:
-    """`jaxwbc evaluate` of fixed, paper defaults, best sweep and tuned on held-out draws."""
-
+def _evaluation(spec: TuneSpec, out: Path, candidates: dict) -> dict:
+    """`jaxwbc evaluate` of fixed and each {name: Params} on held-out draws."""
     from jaxwbc.evaluate import run as evaluate_lib
 
-    named = {"fixed": base.fixed_admittance(), "paper_defaults": base}
-    if best_sweep is not None:
-        named["best_sweep"] = best_sweep
-    named["tuned"] = tuned
+    named = {"fixed": candidates["paper_defaults"].fixed_admittance(), **candidates}
     evaluation = {
         "preset": "default", "plant": spec.plant, "draws": spec.evaluation_draws,
         "seed": spec.seed + 1_000_003,  # never the training draws' stream
