@@ -4,10 +4,9 @@ the simulated robot (native MuJoCo in its own thread), as `jaxwbc run --robot si
 For each rate (500 Hz and 1 kHz by default) it runs `--steps` cycles and reports the
 period jitter (the wake-up's lateness after each cycle's due time: median, p99, max),
 the step + I/O time of a cycle (read, watchdog, controller, speed guard, send: median,
-p99), the deadline misses per 10,000 cycles (a cycle whose step + I/O ended past its
-period, plus whole periods skipped), and the simulated robot's physics steps that ran
-more than one timestep late. The log is written as in `jaxwbc run` (its time is in the
-cycle after `send`, outside step + I/O, but inside the period). The watchdogs run with
+p99), the deadline misses per 10,000 periods (a cycle whose step + I/O ended past its
+period, plus whole periods skipped), and the simulated robot's physics stalls of more
+than one timestep. The log is written as in `jaxwbc run` (by its writer thread). The watchdogs run with
 their defaults but for `deadline_misses`, raised so that a trip does not end the
 measurement (a trip would stop the controller and make later cycles cheaper).
 
@@ -49,7 +48,7 @@ def measure(artifact: Path, rate: float, steps: int, pin: int | None, folder: Pa
         "rate": rate, "cycles": summary.steps,
         "jitter_us": (np.median(lateness), np.percentile(lateness, 99), lateness.max()),
         "work_us": (np.median(work), np.percentile(work, 99)),
-        "misses_per_10k": 1e4 * summary.missed / max(1, summary.steps + summary.missed),
+        "misses_per_10k": 1e4 * summary.missed / max(1, summary.steps + summary.skipped),
         "trips": sorted({rule for _, rule, _ in summary.trips}),
         "sim_late": robot.late_steps, "sim_steps": robot.physics_steps,
     }  # fmt: skip

@@ -125,13 +125,17 @@ def create_exclusive(path: str | Path, data: bytes | str) -> bool:
     return True
 
 
-def open_stream(path: str | Path, what: str = "file"):
-    """A binary file opened for a log written as it grows (see `sync`); one-line errors."""
+def open_stream(path: str | Path, what: str = "file", exclusive: bool = False):
+    """A binary file opened for a log written as it grows (see `sync`); one-line errors.
+
+    `exclusive`: refuse a path that exists (a record is never overwritten)."""
     path = Path(path)
     if not path.parent.is_dir():
         raise FileError(path, f"cannot write the {what}: no such directory")
     try:
-        return open(path, "wb")
+        return open(path, "xb" if exclusive else "wb")
+    except FileExistsError:
+        raise FileError(path, f"the {what} exists already: choose another path") from None
     except OSError as error:
         raise FileError(path, f"cannot write the {what}: {error.strerror}") from None
 

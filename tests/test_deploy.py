@@ -78,7 +78,7 @@ def _run(backend, tmp_path, robot, config, duration=DURATION, reset_at=(RESET_AT
     loop = RealTimeLoop(robot, backend, rate=RATE, watchdog=config, log=log)
 
     def reset_later():
-        while not hasattr(loop, "_t0"):
+        while loop._t0 is None:
             time.sleep(0.005)
         for at in reset_at:
             time.sleep(max(0.0, loop._t0 + at - time.perf_counter()))
@@ -99,7 +99,8 @@ def _commands(topics):
 def test_each_fault_trips_its_rule_ramps_to_zero_and_latches_until_reset(live, tmp_path, kind):
     rule = faults_lib.RULE[kind]
     config = dataclasses.replace(RELAXED, **{f: getattr(DEFAULTS, f) for f in ARMED[rule]})
-    fault = faults_lib.Fault(kind, FAULT_AT, 0.02 if kind == "wrench-spike" else FAULT_FOR)
+    # a 0.1 s spike: one at its default 20 ms could fall between two cycles of a busy core
+    fault = faults_lib.Fault(kind, FAULT_AT, 0.1 if kind == "wrench-spike" else FAULT_FOR)
     robot = SimRobot("shuttle", faults=(fault,), seed=3)
     loop, summary, topics = _run(live, tmp_path, robot, config)
 
@@ -139,10 +140,10 @@ def test_a_latched_stop_refuses_a_reset_while_its_rule_still_trips(live, tmp_pat
 
 
 class _Slow:
-    """A backend that becomes slower than the period, or returns NaN, from `after` s on."""
+    """A backend slower than the period, or returning NaN, from `after` to `until` s."""
 
-    def __init__(self, inner, after, nan=False):
-        self.inner, self.after, self.nan = inner, after, nan
+    def __init__(self, inner, after, until, nan=False):
+        self.inner, self.after, self.until, self.nan = inner, after, until, nan
         self.params, self.robot = inner.params, inner.robot
 
     def describe(self):
@@ -150,22 +151,28 @@ class _Slow:
 
     def step(self, obs, dt, reset):
         command, info = self.inner.step(obs, dt, reset)
-        if obs.time >= self.after:
+        if self.after <= obs.time < self.until:
             if self.nan:
                 return Command.from_vector(np.full(8, np.nan)), info
-            time.sleep(1.5 * PERIOD)
+            time.sleep(3 * PERIOD)
         return command, info
 
 
 @pytest.mark.parametrize(("nan", "rule"), [(False, "deadline"), (True, "controller-fault")])
 def test_deadline_and_controller_fault_rules(live, tmp_path, nan, rule):
-    config = dataclasses.replace(RELAXED, deadline_misses=5, controller_faults=3)
-    backend = _Slow(live, after=0.5, nan=nan)
-    _, summary, topics = _run(backend, tmp_path, SimRobot("shuttle"), config, 1.2, ())
+    # deadline: each slow cycle (3 periods) counts 3 misses, so 10 trip in 4 slow cycles;
+    # a spurious trip before them would take a 50 ms stall of the process
+    armed = {"controller_faults": 3} if nan else {"deadline_misses": 10}
+    config = dataclasses.replace(RELAXED, **armed)
+    backend = _Slow(live, after=0.5, until=0.7, nan=nan)
+    _, summary, topics = _run(backend, tmp_path, SimRobot("shuttle"), config, 1.4, (1.0,))
     first_time, first_rule, _ = summary.trips[0]
     assert first_rule == rule
-    # the 5 misses take 5 slow cycles (1.5 periods each); a NaN command trips at once
-    assert 0.5 <= first_time <= 0.5 + (0.0 if nan else 8 * PERIOD) + SCHEDULING
+    assert summary.resets == 1, summary.trips  # once the controller behaves, a reset restarts it
+    ran = [m["step"] * PERIOD for _, m in topics["/jaxwbc/info"] if m["ran"]]
+    assert max(ran) > 1.1, summary.trips
+    # a NaN command trips at once
+    assert 0.5 <= first_time <= 0.5 + (0.0 if nan else 14 * PERIOD) + SCHEDULING
     assert np.isfinite(_commands(topics)[1]).all()
     assert summary.non_finite_sent == 0
 
@@ -291,18 +298,38 @@ def test_watchdog_config_errors_name_the_field():
     assert faults_lib.parse("comm-loss@1.5+0.25") == faults_lib.Fault("comm-loss", 1.5, 0.25)
 
 
-def test_speed_profile_lowers_the_box_and_the_guard_keeps_the_direction():
+def test_speed_profile_lowers_the_box_and_the_guard_meets_every_limit():
     params, robot = jaxwbc.Params.default(), jaxwbc.Robot.mir100_ur10e()
     profile = speed_profile.PROFILES["collaborative"]
     limits = profile.limits(params, robot)
     np.testing.assert_allclose(limits[:2], 0.6 / 0.0625)
     np.testing.assert_allclose(limits[2:], 1.0)
     np.testing.assert_allclose(profile.params(params, robot).get("joint_speed_max"), 1.0)
-    command = Command(np.array([19.2, 9.6]), np.array([0.5, 0, 0, 0, 0, 0]))
-    guarded, limited = speed_profile.guard(command, limits)
+    guard = speed_profile.Guard(profile, params, robot)
+    # the wheels at twice their limit, straight ahead: scaled by 2, direction kept
+    straight = Command(np.array([19.2, 19.2]), np.zeros(6))
+    guarded, limited = guard(straight, None)
     assert limited
-    np.testing.assert_allclose(guarded.vector(), command.vector() / 2)  # 19.2 is twice 9.6
-    assert speed_profile.guard(guarded, limits) == (guarded, False)
+    np.testing.assert_allclose(guarded.vector(), straight.vector() / 2)
+    # wheels within their limit can still spin the base: the yaw rate bounds that
+    spin = Command(np.array([-9.0, 9.0]), np.zeros(6))
+    guarded, limited = guard(spin, None)
+    yaw = 0.0625 * (guarded.wheel_speeds[1] - guarded.wheel_speeds[0]) / 0.4452
+    assert limited and yaw == pytest.approx(0.5)
+    # the far end's speed, against MuJoCo's own velocity of the plank_end site
+    reading = _reading(0.0, 0.0)
+    q = np.asarray(robot.q_home)
+    reading = dataclasses.replace(reading, q_arm=q)
+    arm = Command(np.zeros(2), np.array([0.9, 0, 0, 0, 0, 0]))  # within every joint limit
+    guarded, limited = guard(arm, reading)
+    model, data = _mujoco_pose(np.zeros(3), q)
+    data.qvel[3:9] = guarded.joint_speeds
+    mujoco.mj_forward(model, data)
+    velocity = np.zeros(6)
+    mujoco.mj_objectVelocity(model, data, mujoco.mjtObj.mjOBJ_SITE, model.site("plank_end").id,
+                             velocity, 0)  # fmt: skip
+    assert limited and np.linalg.norm(velocity[3:]) == pytest.approx(1.2, rel=1e-9)
+    assert guard(guarded, reading) == (guarded, False)
 
 
 def _mujoco_pose(base_pose, q_arm):

@@ -43,16 +43,22 @@ class ArtifactBackend:
         self.loaded = load(path)
         self.tunable = "params" in self.loaded.layouts
         self._params = self.loaded.params_vector(params) if self.tunable else None
-        self.params = params
+        # a baked artifact's own gains (its speed box, for the guard), else those given
+        header_params = params_file.from_json(self.loaded.header["params"])
+        self.params = header_params if params is None else params
         # committed to the device from the start: an uncommitted state on the first call and
         # the committed output after it would be two jit cache entries (a second compile)
         self._state = jax.device_put(self.loaded.zero_state(), jax.devices()[0])
 
+    def set_params(self, params: ctl.Params) -> None:
+        """New parameters for a tunable artifact (its own inputs, no recompile)."""
+        self._params = self.loaded.params_vector(params)
+        self.params = params
+
     def describe(self) -> dict:
-        header = self.loaded.header
-        params = params_file.to_json(self.params) if self.params is not None else header["params"]
         return {"kind": "artifact", "artifact": self.path, "sha256": self.sha256,
-                "variant": header["variant"], "params": params}  # fmt: skip
+                "variant": self.loaded.header["variant"],
+                "params": params_file.to_json(self.params)}  # fmt: skip
 
     def step(self, obs: ctl.Observation, dt: float, reset: bool):
         vector = self.loaded.pack_input(obs, dt, reset)

@@ -30,7 +30,8 @@ def add_parsers(add_command) -> None:
     run.add_argument("--rate", type=float, default=500.0, help="control rate, Hz")
     run.add_argument("--duration", type=float, default=None, metavar="S",
                      help="stop after S seconds (none: until Ctrl-C)")  # fmt: skip
-    run.add_argument("--log", default="run.mcap", metavar="PATH", help="the MCAP log")
+    run.add_argument("--log", default=None, metavar="PATH",
+                     help="the MCAP log, a new file (default: run-DATE-TIME.mcap)")  # fmt: skip
     run.add_argument("--profile", choices=("collaborative", "full"), default="collaborative",
                      help="speed limits (jaxwbc/deploy/speed_profile.py)")  # fmt: skip
     run.add_argument("--watchdog", metavar="FILE", default=None,
@@ -66,11 +67,27 @@ def add_parsers(add_command) -> None:
     replay.set_defaults(handler=replay_command)
 
 
-def _check_robot(args) -> tuple:
-    """The parsed faults, after checking `--robot` and `--inject` (before anything heavy)."""
+def _check_arguments(args) -> tuple:
+    """Every plain argument checked before anything heavy; returns the parsed faults."""
+    import math
+    import os
+
     from jaxwbc.deploy import faults
     from jaxwbc.errors import ConfigError
 
+    for name, value, positive in (
+        ("--rate", args.rate, True), ("--duration", args.duration, True),
+        ("--latency", args.latency, False), ("--jitter", args.jitter, False),
+    ):  # fmt: skip
+        if value is not None and not (
+            math.isfinite(value) and (value > 0 if positive else value >= 0)
+        ):
+            raise ConfigError(
+                name, value, f"must be a finite number {'> 0' if positive else '>= 0'}"
+            )
+    if args.pin is not None and args.pin not in os.sched_getaffinity(0):
+        cores = sorted(os.sched_getaffinity(0))
+        raise ConfigError("--pin", args.pin, f"must be one of this process's cores {cores}")
     injected = tuple(faults.parse(text) for text in args.inject)
     if args.robot != "sim":
         if injected:
@@ -100,6 +117,8 @@ def _robot(args, injected):
 
 def run_command(args: argparse.Namespace) -> int:
     import signal
+    import time
+    from pathlib import Path
 
     import jax
 
@@ -112,21 +131,27 @@ def run_command(args: argparse.Namespace) -> int:
     from jaxwbc.deploy.loop import RealTimeLoop
     from jaxwbc.deploy.mcap_log import McapLog
     from jaxwbc.deploy.watchdog import WatchdogConfig
+    from jaxwbc.errors import ConfigError, FileError
 
-    injected = _check_robot(args)
+    injected = _check_arguments(args)
     profile = speed_profile.get(args.profile)
     watchdog = WatchdogConfig()
     if args.watchdog:
         table = files.read_toml(args.watchdog, "watchdog file")
+        for key in table:
+            if key != "watchdog":
+                raise ConfigError(f"{args.watchdog}: [{key}]", table[key],
+                                  "unknown table; the thresholds go in [watchdog]")  # fmt: skip
         watchdog = WatchdogConfig.from_dict(table.get("watchdog", {}), "watchdog")
+    if args.log is None:
+        args.log = time.strftime("run-%Y%m%d-%H%M%S.mcap")
+    if Path(args.log).exists():  # checked now, not after the robot is up
+        raise FileError(args.log, "the log exists already: choose another path")
     robot_geometry = Robot.mir100_ur10e()
     if args.artifact:
-        probe = backend_lib.ArtifactBackend(args.artifact)
-        params = None
-        if probe.tunable:
-            params = profile.params(params_file.from_json(probe.loaded.header["params"]),
-                                    robot_geometry)  # fmt: skip
-        backend = backend_lib.ArtifactBackend(args.artifact, params) if params else probe
+        backend = backend_lib.ArtifactBackend(args.artifact)
+        if backend.tunable:  # the profile's box as the parameters it takes
+            backend.set_params(profile.params(backend.params, robot_geometry))
     else:
         params = params_file.read(args.params) if args.params else Params.default()
         backend = backend_lib.LiveBackend(profile.params(params, robot_geometry), robot_geometry)
@@ -140,9 +165,14 @@ def run_command(args: argparse.Namespace) -> int:
         "versions": {"jaxwbc": __version__, "jax": jax.__version__},
     }  # fmt: skip
     loop.log = McapLog(args.log, metadata)
+
+    def stop(signum, _frame):  # a first Ctrl-C ramps to zero; a second one interrupts
+        loop.request_stop()
+        signal.signal(signum, signal.default_int_handler)
+
     signal.signal(signal.SIGUSR1, lambda *_: loop.request_reset())
-    signal.signal(signal.SIGINT, lambda *_: loop.request_stop())
-    signal.signal(signal.SIGTERM, lambda *_: loop.request_stop())
+    signal.signal(signal.SIGINT, stop)
+    signal.signal(signal.SIGTERM, stop)
     print(f"run: {args.robot} robot at {args.rate:g} Hz, {args.profile} profile, log {args.log}"
           " (Ctrl-C stops; kill -USR1 resets a latched stop)", flush=True)  # fmt: skip
     summary = loop.run(args.duration)

@@ -14,6 +14,7 @@ Wiring (a sketch; the transport is the user's, e.g. rclpy):
 
 from __future__ import annotations
 
+import math
 import time
 
 import numpy as np
@@ -38,6 +39,8 @@ class HardwareRobot:
         self.tcp_in_flange = tcp_in_flange
 
     def start(self) -> None:
+        q, ur_wrench, _ = self.arm.read()
+        wrench_to_world(self.robot, np.zeros(3), q, ur_wrench, self.tcp_in_flange)  # compile
         deadline = time.perf_counter() + 5.0
         while not np.isfinite(self.base.pose()[1]):
             if time.perf_counter() > deadline:
@@ -51,7 +54,9 @@ class HardwareRobot:
             raise CommunicationError(f"UR10e: {error}") from error
         pose, pose_stamp = self.base.pose()
         wrench = wrench_to_world(self.robot, pose, q, ur_wrench, self.tcp_in_flange)
-        acknowledged = min(self.arm.command_stamp, self.base.command_stamp)
+        # both drives must have applied a command for it to count (nan: not yet)
+        stamps = (self.arm.command_stamp, self.base.command_stamp)
+        acknowledged = float("nan") if any(map(math.isnan, stamps)) else min(stamps)
         return Reading(
             wrench=wrench, base_pose=pose, q_arm=q,
             stamps={"wrench": arm_stamp, "joints": arm_stamp, "base": pose_stamp},
@@ -68,9 +73,19 @@ class HardwareRobot:
             raise CommunicationError(f"send: {error}") from error
 
     def stop(self) -> None:
-        self.base.stop()
-        self.arm.stop()
+        self._each("stop", (self.base.stop, self.arm.stop))
 
     def close(self) -> None:
-        self.base.stop()
-        self.arm.close()
+        self._each("close", (self.base.stop, self.arm.close))
+
+    @staticmethod
+    def _each(what: str, actions) -> None:
+        """Attempt every action, whatever the others do; one CommunicationError for all."""
+        errors = []
+        for action in actions:
+            try:
+                action()
+            except Exception as error:  # ur_rtde raises RuntimeError, a transport anything
+                errors.append(f"{type(error).__name__}: {error}")
+        if errors:
+            raise CommunicationError(f"{what}: " + "; ".join(errors))

@@ -26,7 +26,9 @@ class Reading:
     """One reading of every sensor, each with its own time stamp.
 
     Attributes:
-        wrench: (6,) N, N m: force and torque at the tool point, world frame.
+        wrench: (6,) N, N m: the wrench the load puts on the robot (the person's pull
+            plus the load's inertia), force and torque about the tool point, world
+            frame, the load's weight removed (a calibrated, zeroed sensor).
         base_pose: (3,) m, m, rad: the wheel-axis mid-point and heading, world frame.
         q_arm: (N_JOINTS,) rad.
         stamps: {"wrench" | "base" | "joints": perf_counter s of that sample}.
@@ -52,6 +54,7 @@ class Reading:
             and np.isfinite(self.base_pose).all()
             and np.isfinite(self.q_arm).all()
             and np.isfinite(self.obstacles).all()
+            and np.isfinite(self.obstacle_velocities).all()
         )
 
 

@@ -24,7 +24,9 @@ ramp starts from the last command that was sent.
 
 from __future__ import annotations
 
+import collections
 import dataclasses
+import gc
 import math
 import os
 import sys
@@ -39,18 +41,26 @@ from jaxwbc.deploy import watchdog as watchdog_lib
 from jaxwbc.deploy.interface import Command, CommunicationError, RobotInterface
 from jaxwbc.errors import ConfigError
 
+HISTORY = 100_000  # cycles whose timings a summary keeps (200 s at 500 Hz)
+
 
 @dataclasses.dataclass
 class RunSummary:
     steps: int = 0
     controller_steps: int = 0
-    missed: int = 0
+    missed: int = 0  # late cycles and whole periods skipped
+    skipped: int = 0  # whole periods skipped after a stall
     trips: list = dataclasses.field(default_factory=list)  # (time s, rule, detail)
     resets: int = 0
     speed_limited: int = 0
     non_finite_sent: int = 0
-    work: list = dataclasses.field(default_factory=list)  # s, step + I/O of every cycle
-    lateness: list = dataclasses.field(default_factory=list)  # s, wake-up after the due time
+    # s, step + I/O and wake-up lateness of the last HISTORY cycles (the log has them all)
+    work: collections.deque = dataclasses.field(
+        default_factory=lambda: collections.deque(maxlen=HISTORY)
+    )
+    lateness: collections.deque = dataclasses.field(
+        default_factory=lambda: collections.deque(maxlen=HISTORY)
+    )
 
 
 class RealTimeLoop:
@@ -94,7 +104,8 @@ class RealTimeLoop:
             from jaxwbc.control.controller import Params
 
             params = Params.default()
-        self.limits = self.profile.limits(params, robot_geometry)
+        self.guard = profile_lib.Guard(self.profile, params, robot_geometry)
+        self._last_reading = None
         self.pin = pin
         self.metadata = metadata or {}
         self._reset_requested = threading.Event()
@@ -102,6 +113,11 @@ class RealTimeLoop:
         self.summary = RunSummary()
         self._active_rules: set[str] = set()
         self._stopped = False
+        self._ending: float | None = None  # when the end of the run began (its ramp)
+        self._stale_at_start = False
+        self._t0: float | None = None
+        self._wall0 = time.time_ns()
+        self._last_sent = Command.zero()
 
     def request_reset(self) -> None:
         self._reset_requested.set()
@@ -113,94 +129,109 @@ class RealTimeLoop:
 
     def run(self, duration: float | None = None) -> RunSummary:
         """Run until `duration` s have passed or `request_stop` (Ctrl-C, SIGTERM in `jaxwbc
-        run`); then ramp to zero as after a trip, and stop the robot."""
-        if self.pin is not None:
-            os.sched_setaffinity(threading.get_native_id(), {self.pin})
+        run`); then ramp to zero as after a trip, and stop the robot. Whatever fails, the
+        robot is stopped and closed and the log finished."""
+        if duration is not None and not (math.isfinite(duration) and duration > 0):
+            raise ConfigError("--duration", duration, "must be a finite number of seconds > 0")
         switch = sys.getswitchinterval()
-        sys.setswitchinterval(1e-4)  # a background thread hands the GIL back within 0.1 ms
-        self.robot.start()
-        compiled = self._warm_up()  # s, reported in the start event
-        self._t0 = time.perf_counter()
-        self._wall0 = time.time_ns()
-        self.watchdog.start(self._t0)
-        self._last_sent = Command.zero()
-        self._reset_next = True
-        self._event(
-            self._t0,
-            "start",
-            "",
-            f"rate {1 / self.period:g} Hz, profile {self.profile.name}, "
-            f"controller compiled in {compiled:.2f} s",
-        )
-        k = 0
         try:
-            ending = None  # when the end began: the ramp to zero, as after a trip
-            while True:
-                due = self._t0 + k * self.period
-                if ending is None and (
-                    self._stop_requested.is_set()
-                    or (duration is not None and due - self._t0 >= duration)
-                ):
-                    ending = due
-                    if self.safe_stop.mode == watchdog_lib.RUNNING:
-                        self.safe_stop.trip(due, self._last_sent)
-                        self._event(due, "stop", "", "the end of the run: ramping to zero")
-                if ending is not None and (
-                    self.safe_stop.mode == watchdog_lib.LATCHED
-                    or due - ending > self.safe_stop.config.ramp_time_max + self.period
-                ):
-                    break
-                delay = due - time.perf_counter()
-                if delay > 0:
-                    time.sleep(delay)
-                self._cycle(k, due)
-                k += 1
-                behind = math.floor((time.perf_counter() - self._t0) / self.period) - k
-                if behind > 0:  # a whole period lost: skip to the next due time
-                    self.summary.missed += behind
-                    k += behind
+            if self.pin is not None:
+                os.sched_setaffinity(threading.get_native_id(), {self.pin})
+            sys.setswitchinterval(1e-4)  # a background thread hands the GIL back within 0.1 ms
+            self.robot.start()
+            compiled = self._warm_up()  # s, reported in the start event
+            gc.collect()
+            gc.freeze()  # what exists now is never scanned again: shorter collector pauses
+            self._loop(duration, compiled)
         finally:
             self._shutdown()
             sys.setswitchinterval(switch)
+            gc.unfreeze()
         return self.summary
+
+    def _loop(self, duration: float | None, compiled: float) -> None:
+        self._t0 = time.perf_counter()
+        self._wall0 = time.time_ns()
+        self.watchdog.start(self._t0)
+        self._reset_next = True
+        detail = (f"rate {1 / self.period:g} Hz, profile {self.profile.name}, "
+                  f"controller compiled in {compiled:.2f} s")  # fmt: skip
+        if self._stale_at_start:
+            detail += ", sensors still stale after 2 s"
+        self._event(self._t0, "start", "", detail)
+        k = 0
+        while True:
+            due = self._t0 + k * self.period
+            if self._ending is None and (
+                self._stop_requested.is_set()
+                or (duration is not None and due - self._t0 >= duration)
+            ):
+                self._ending = due
+                if self.safe_stop.mode == watchdog_lib.RUNNING:
+                    self.safe_stop.trip(due, self._last_sent)
+                    self._event(due, "stop", "", "the end of the run: ramping to zero")
+            if self._ending is not None and (
+                self.safe_stop.mode == watchdog_lib.LATCHED
+                or due - self._ending > self.safe_stop.config.ramp_time_max + self.period
+            ):
+                return
+            delay = due - time.perf_counter()
+            if delay > 0:
+                time.sleep(delay)
+            missed = self._cycle(k, due)
+            k += 1
+            behind = max(0, math.floor((time.perf_counter() - self._t0) / self.period) - k)
+            self.watchdog.note_cycle(missed, behind)
+            if behind:  # whole periods lost: skip to the next due time, each one a miss
+                self.summary.missed += behind
+                self.summary.skipped += behind
+                k += behind
 
     def _warm_up(self) -> float:
         """Compile the controller on a first reading before the clock starts (s taken).
 
         The command is not sent: the first cycle restarts the controller (reset) anyway.
+        Then wait (at most 2 s) until every sensor is fresh by its own bound: a busy
+        compile may have starved a simulated robot.
         """
         start = time.perf_counter()
-        while True:
-            try:
-                reading = self.robot.read()
-                break
-            except CommunicationError:
-                if time.perf_counter() - start > 5.0:
-                    raise
-                time.sleep(self.period)
-        self.backend.step(backend_lib.observation(reading, 0.0), self.period, True)
+        reading = self._read_within(5.0)
+        command, _ = self.backend.step(backend_lib.observation(reading, 0.0), self.period, True)
+        self.guard(command, reading)  # its Cartesian speeds compile too
         compiled = time.perf_counter() - start
-        # begin when the robot streams fresh data (a busy compile may have starved it)
-        bound = min(self.watchdog.config.wrench_max_age, self.watchdog.config.joints_max_age)
+        c = self.watchdog.config
+        bounds = {"wrench": c.wrench_max_age, "joints": c.joints_max_age, "base": c.base_max_age}
         waited = time.perf_counter()
         while time.perf_counter() - waited < 2.0:
-            try:
-                reading = self.robot.read()
-            except CommunicationError:
-                continue
+            reading = self._read_within(1.0)
             now = time.perf_counter()
-            if max(now - stamp for stamp in reading.stamps.values()) < bound / 2:
+            if all(now - reading.stamps[s] < bound / 2 for s, bound in bounds.items()):
                 break
             time.sleep(self.period)
+        else:
+            self._stale_at_start = True  # reported in the start event; the rules will trip
         return compiled
 
-    def _cycle(self, k: int, due: float) -> None:
+    def _read_within(self, seconds: float):
+        began = time.perf_counter()
+        while True:
+            try:
+                return self.robot.read()
+            except CommunicationError:
+                if time.perf_counter() - began > seconds:
+                    raise
+                time.sleep(self.period)
+
+    def _cycle(self, k: int, due: float) -> bool:
+        """One cycle; True when its step + I/O ended past the period (a miss)."""
         wake = time.perf_counter()
         try:
             reading = self.robot.read()
         except CommunicationError:
             reading = None
         self.watchdog.note_read(wake, reading is not None)
+        if reading is not None:
+            self._last_reading = reading
         t_read = time.perf_counter()
         for stamp, text in getattr(self.robot, "events", lambda: [])():
             self._event(stamp, "fault", "", text)
@@ -228,7 +259,7 @@ class RealTimeLoop:
         if trips:
             self._trip(t_control, trips)
         if self.safe_stop.mode == watchdog_lib.RUNNING:
-            command, limited = profile_lib.guard(controller_command, self.limits)
+            command, limited = self.guard(controller_command, reading or self._last_reading)
             self.summary.speed_limited += limited
         else:
             command = self.safe_stop.command(t_control)
@@ -247,7 +278,6 @@ class RealTimeLoop:
         self._last_sent = command
         t_sent = time.perf_counter()
         missed = t_sent > due + self.period
-        self.watchdog.note_cycle(missed)
         self.summary.steps += 1
         self.summary.controller_steps += ran
         self.summary.missed += missed
@@ -256,11 +286,13 @@ class RealTimeLoop:
         if self.log is not None:
             self._log(k, due, reading, command, controller_command, info, ran, reset, limited,
                       (wake, t_read, t_control, t_sent), missed)  # fmt: skip
+        return missed
 
     def _trip(self, now: float, trips) -> None:
         was_running = self.safe_stop.mode == watchdog_lib.RUNNING
         if was_running:
             self.safe_stop.trip(now, self._last_sent)
+            self.watchdog.clear_counts()
             self._stopped = False
             self._reset_next = True
         for rule, detail in trips:
@@ -271,6 +303,10 @@ class RealTimeLoop:
 
     def _try_reset(self, now: float, trips) -> None:
         if self.safe_stop.mode == watchdog_lib.RUNNING:
+            return
+        if self._ending is not None or self.safe_stop.mode != watchdog_lib.LATCHED:
+            why = "the run is ending" if self._ending is not None else "still ramping to zero"
+            self._event(now, "reset-refused", "", why)
             return
         if trips:
             self._event(now, "reset-refused", ",".join(r for r, _ in trips), "rules still trip")
@@ -284,18 +320,23 @@ class RealTimeLoop:
         self._stopped = True
         try:
             self.robot.stop()
-        except CommunicationError:
-            pass
+        except Exception as error:  # a stop that fails is an event, never the end of the loop
+            self._event(time.perf_counter(), "error", "", f"robot.stop failed: {error}")
 
     def _shutdown(self) -> None:
+        """Zero, stop, close, finish the log: each attempted whatever the others do."""
         now = time.perf_counter()
-        self._event(now, "end", "", f"{self.summary.steps} steps, {self.summary.missed} missed")
-        try:
-            self.robot.send(Command.zero(), now)
-        except CommunicationError:
-            pass
-        self._robot_stop()
-        self.robot.close()
+        if self._t0 is not None:
+            self._event(now, "end", "", f"{self.summary.steps} steps, {self.summary.missed} missed")
+        for what, action in (
+            ("send", lambda: self.robot.send(Command.zero(), time.perf_counter())),
+            ("stop", self._robot_stop),
+            ("close", self.robot.close),
+        ):
+            try:
+                action()
+            except Exception as error:
+                self._event(time.perf_counter(), "error", "", f"robot.{what} failed: {error}")
         if self.log is not None:
             self.log.close()
 
@@ -305,7 +346,7 @@ class RealTimeLoop:
         return self._wall0 + round((stamp - self._t0) * 1e9)
 
     def _event(self, stamp: float, kind: str, rule: str, detail: str) -> None:
-        if self.log is not None:
+        if self.log is not None and self._t0 is not None:
             self.log.write("/jaxwbc/event", self._time_ns(stamp),
                            {"kind": kind, "rule": rule, "detail": detail,
                             "time": stamp - self._t0})  # fmt: skip

@@ -6,12 +6,16 @@ Topics (message encoding `json`, each with a JSON Schema, so Foxglove shows the 
     /jaxwbc/command      step, wheel_speeds, joint_speeds: what was sent to the drives
     /jaxwbc/info         step, mode, ran, reset, the controller's own command and `Info`
     /jaxwbc/timing       step, lateness, read, control, send, work (s), missed
-    /jaxwbc/event        kind (trip, reset, reset-refused, fault, start, end), rule, detail
+    /jaxwbc/event        kind (start, trip, reset, reset-refused, fault, stop, error, end),
+                         rule, detail, time
 
 `log_time` (and `publish_time`) is the step's time stamp in ns since the Unix epoch:
 the wall clock at the run's start plus the loop's monotonic time. The run's
 description (controller, parameters, rate, profile, watchdog thresholds, versions) is
 an MCAP metadata record named `jaxwbc`, each value a JSON string.
+
+Non-finite numbers (a NaN reading, an age before the first acknowledgement) are written
+as JSON `null` and read back as NaN.
 
 Crash safety: messages go into chunks, and the chunk is closed and the file flushed to
 the operating system at least every `flush_period` (0.5 s) of log time, so a killed
@@ -24,7 +28,10 @@ to its last whole chunk. Chunks are uncompressed: no codec to install.
 from __future__ import annotations
 
 import json
+import math
+import queue
 import struct
+import threading
 import time
 from pathlib import Path
 
@@ -47,28 +54,44 @@ _SCHEMAS = {
 }  # fmt: skip
 
 
-def _plain(value):
-    if isinstance(value, np.ndarray):
+def _json_ready(value):
+    """`value` with arrays as lists and every non-finite float as None (JSON has no NaN;
+    Foxglove's parser refuses the `NaN` token). Readers turn None back into NaN."""
+    if isinstance(value, dict):
+        return {k: _json_ready(v) for k, v in value.items()}
+    if isinstance(value, np.ndarray | np.generic):
+        if value.dtype.kind == "f" and not np.isfinite(value).all():
+            return np.where(np.isfinite(value), value, None).tolist()
         return value.tolist()
-    if isinstance(value, np.generic):
-        return value.item()
-    raise TypeError(f"not JSON: {type(value).__name__}")
+    if isinstance(value, float) and not math.isfinite(value):
+        return None
+    if isinstance(value, list | tuple):
+        return [_json_ready(v) for v in value]
+    return value
 
 
 def encode(message: dict) -> bytes:
     """JSON of a message; floats keep every bit (Python's repr), so replays are exact."""
-    return json.dumps(message, default=_plain, allow_nan=True).encode()
+    return json.dumps(_json_ready(message), allow_nan=False).encode()
 
 
 class McapLog:
-    """An MCAP writer for one run (see the module docstring). Use as a context manager."""
+    """An MCAP writer for one run (see the module docstring). Use as a context manager.
+
+    `write` only queues the message: a writer thread encodes it, writes it, closes the
+    chunks and fsyncs, so none of that (~0.15 ms a cycle, ~1 ms a chunk, an fsync's
+    milliseconds or, on a busy disk, far more) runs in the control loop's thread. A
+    killed process loses the queue with the open chunk: still at most `flush_period`.
+    With `exclusive` (the default) the path must not exist: a run's log is never
+    overwritten.
+    """
 
     def __init__(self, path: str | Path, metadata: dict, *, flush_period: float = 0.5,
-                 fsync_period: float = 5.0):  # fmt: skip
+                 fsync_period: float = 5.0, exclusive: bool = True):  # fmt: skip
         from mcap.writer import CompressionType, Writer
 
         self.path = Path(path)
-        self._file = files.open_stream(self.path, "log")
+        self._file = files.open_stream(self.path, "log", exclusive=exclusive)
         self._writer = Writer(self._file, compression=CompressionType.NONE)
         self._writer.start(profile="", library="jaxwbc")
         self._channels = {}
@@ -83,7 +106,8 @@ class McapLog:
                 topic=topic, message_encoding="json", schema_id=schema_id
             )
         self._writer.add_metadata(
-            METADATA_NAME, {k: json.dumps(v, default=_plain) for k, v in metadata.items()}
+            METADATA_NAME,
+            {k: json.dumps(_json_ready(v), allow_nan=False) for k, v in metadata.items()},
         )
         self._sequence = 0
         self.flush_period = flush_period
@@ -91,8 +115,25 @@ class McapLog:
         self._last_flush = None
         self._last_fsync = time.monotonic()
         self._writer.flush()
+        self._queue: queue.SimpleQueue = queue.SimpleQueue()
+        self._error: BaseException | None = None
+        self._thread = threading.Thread(target=self._drain, name="jaxwbc-log", daemon=True)
+        self._thread.start()
 
     def write(self, topic: str, log_time_ns: int, message: dict) -> None:
+        """Queue one message (the arrays in it must not change afterwards)."""
+        if self._error is not None:
+            raise FileError(self.path, f"the log's writer failed: {self._error}")
+        self._queue.put((topic, log_time_ns, message))
+
+    def _drain(self) -> None:
+        try:
+            while (item := self._queue.get()) is not None:
+                self._write(*item)
+        except BaseException as error:  # surfaced by the next write and by close
+            self._error = error
+
+    def _write(self, topic: str, log_time_ns: int, message: dict) -> None:
         self._sequence += 1
         self._writer.add_message(
             channel_id=self._channels[topic], log_time=log_time_ns, data=encode(message),
@@ -101,10 +142,10 @@ class McapLog:
         if self._last_flush is None:
             self._last_flush = log_time_ns
         if log_time_ns - self._last_flush >= self.flush_period * 1e9:
-            self.flush()
+            self._flush()
             self._last_flush = log_time_ns
 
-    def flush(self) -> None:
+    def _flush(self) -> None:
         """Close the open chunk and hand everything to the OS (fsync now and then)."""
         self._writer.flush()
         if time.monotonic() - self._last_fsync >= self.fsync_period:
@@ -112,9 +153,17 @@ class McapLog:
             self._last_fsync = time.monotonic()
 
     def close(self) -> None:
-        self._writer.finish()
-        files.sync(self._file)
-        self._file.close()
+        """Write what is queued, finish the file (summary, footer), fsync, close."""
+        self._queue.put(None)
+        self._thread.join()
+        try:
+            if self._error is None:
+                self._writer.finish()
+            files.sync(self._file)
+        finally:
+            self._file.close()
+        if self._error is not None:
+            raise FileError(self.path, f"the log's writer failed: {self._error}")
 
     def __enter__(self) -> McapLog:
         return self
@@ -166,7 +215,7 @@ def write_simulation(path: str | Path, arrays: dict, metadata: dict, dt: float) 
     """
     obstacles = np.asarray(arrays["obstacles"])
     mask = np.asarray(arrays["obstacle_mask"])
-    with McapLog(path, metadata) as log:
+    with McapLog(path, metadata, exclusive=False) as log:  # simulate's outputs are remade
         times = np.asarray(arrays["time"])
         for k, t in enumerate(times):
             stamp = round(float(t) * 1e9)

@@ -8,6 +8,10 @@ transport calls `update_pose` whenever a pose arrives, and `pose()` holds the la
 with its time stamp, so the `stale-base` rule sees its age (set `base_max_age` in the
 watchdog config to the pose's period plus its jitter, e.g. 0.15 s at 10 Hz).
 
+Use a smooth pose (wheel odometry, or odometry fused with localisation), not the raw
+map localisation, which jumps when it corrects. `send_velocity` runs in the loop's
+thread at the control rate: make it a non-blocking hand-off (a ROS 2 publish is).
+
 The controller's base frame is the wheel-axis mid-point (`Robot`); a pose source that
 reports another point on the heading axis gives its offset as `axis_offset` (m, the
 wheel axis ahead of the reported point; negative behind it).

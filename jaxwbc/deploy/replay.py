@@ -2,9 +2,13 @@
 
 Every step on which the run's controller ran (`/jaxwbc/info` `ran`) is given the
 logged observation, period and reset flag, in order, so the controller's state follows
-the run's. With the run's own controller (the same artifact, checked by its SHA-256, or
-the live step with the logged parameters) the commands are reproduced exactly; with
-other parameters they are what those would have commanded on the same recording.
+the run's, and the command it returns is compared with the run controller's own
+(`/jaxwbc/info` `controller_command`: before the speed guard and any ramp, not what
+`/jaxwbc/command` says was sent). With the run's own controller (the same artifact,
+checked by its SHA-256, or the live step with the logged parameters) on the same
+machine and jaxlib, the commands are reproduced exactly (another jaxlib or CPU compiles
+anew and may round differently); with other parameters (the run's speed profile
+applied to them too) they are what those would have commanded on the same recording.
 """
 
 from __future__ import annotations
@@ -16,9 +20,10 @@ import numpy as np
 
 from jaxwbc import params_file
 from jaxwbc.control import controller as ctl
+from jaxwbc.control.robot import Robot
 from jaxwbc.deploy import backend as backend_lib
-from jaxwbc.deploy import mcap_log
-from jaxwbc.errors import ArtifactError, FileError
+from jaxwbc.deploy import mcap_log, speed_profile
+from jaxwbc.errors import ArtifactError, ConfigError, FileError
 
 
 @dataclasses.dataclass
@@ -48,9 +53,18 @@ def _observation(message: dict) -> ctl.Observation:
 def make_backend(metadata: dict, params_path: str | None, artifact: str | None):
     """The controller to replay with (see the module docstring)."""
     logged = metadata.get("controller", {})
+    kind = logged.get("kind")
+    if kind not in ("artifact", "live"):
+        raise ConfigError(
+            "controller.kind", kind,
+            "replay needs a `jaxwbc run` log; a simulated rollout logs every log_every-th step",
+        )  # fmt: skip
     if params_path is not None:
-        return backend_lib.LiveBackend(params_file.read(params_path))
-    if logged.get("kind") == "artifact":
+        params = params_file.read(params_path)
+        if metadata.get("profile") in speed_profile.PROFILES:
+            params = speed_profile.get(metadata["profile"]).params(params, Robot.mir100_ur10e())
+        return backend_lib.LiveBackend(params)
+    if kind == "artifact":
         path = artifact or logged["artifact"]
         if not Path(path).exists():
             raise FileError(path, "the run's artifact is not here: pass --artifact PATH")

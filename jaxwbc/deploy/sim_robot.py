@@ -25,6 +25,7 @@ from __future__ import annotations
 import collections
 import dataclasses
 import functools
+import math
 import threading
 import time
 
@@ -162,7 +163,7 @@ class SimRobot:
         self.origin = float("inf")  # perf_counter s of the first command: the scenario's t = 0
         self._operator_ticks = 0
         self.physics_steps = 0
-        self.late_steps = 0  # physics steps that started more than one timestep late
+        self.late_steps = 0  # stalls of more than one timestep (the lost time is dropped)
 
     # --- RobotInterface ---------------------------------------------------------------
 
@@ -240,7 +241,10 @@ class SimRobot:
             if delay > 0:
                 time.sleep(delay)
             elif -delay > self.timestep:
+                # a stall: drop the lost time rather than run the steps back to back (a
+                # burst faster than the wall clock, holding the GIL, starves the loop)
                 self.late_steps += 1
+                n = max(n, math.floor((time.perf_counter() - self.epoch) / self.timestep))
             now = time.perf_counter()
             for fault in self.faults:
                 if not started[fault] and fault.active(now - self.origin):

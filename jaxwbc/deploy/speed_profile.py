@@ -1,22 +1,32 @@
 """Speed limits of a run: the `collaborative` profile (the default of `jaxwbc run`) or `full`.
 
-A profile lowers the QP's box on the wheel and joint speeds (`MotionParams`) where the
-controller takes `Params` (the live controller, a tunable artifact), and `guard` holds
-every command sent to it in any case (a baked artifact keeps its own box): a command
-over the limit is scaled down as a whole, keeping its direction, and the step is
-counted and logged (`/jaxwbc/info` field `speed_limited`), never clipped silently.
+A profile bounds what a person next to the robot meets, not only the drives:
+- each drive: the wheels at `base_speed` of rim speed, every joint at `joint_speed`
+  (these also lower the QP's box, `MotionParams`, where the controller takes `Params`:
+  the live controller, a tunable artifact; a baked artifact keeps its own box);
+- the base's yaw rate (`yaw_rate`): wheels within their limit can still spin the base
+  in place, and the plank's far end, ~3.5 m from the wheel axis, sweeps at 3.5 x that;
+- the Cartesian speed of the tool point (`tool_speed`) and of the plank's far end
+  (`end_speed`), J qdot at the reading's pose (the controller's own kinematics).
+
+`Guard` holds every command sent: a command over any limit is scaled down as a whole
+(every speed above is linear in the command, so the scaled one meets them all and
+keeps its direction), and the step is counted and logged (`/jaxwbc/info` field
+`speed_limited`), never clipped silently.
 
 The collaborative numbers are ours, not a standard's: ISO/TS 15066 leaves the speeds to
-the installation's risk assessment. 0.6 m/s at the base is inside the simulated
-operator's preferred walking speeds (0.4-0.8 m/s) and below the MiR100's 1.5 m/s; 1.0
-rad/s at every joint is about half of the UR10e's base and shoulder limits (2.09 rad/s)
-and a third of the wrists' (3.14 rad/s).
+the installation's risk assessment. 0.6 m/s at the base and 1.2 m/s at the tool and
+the far end sit around the simulated operator's preferred walking speeds (0.4-0.8 m/s)
+and below the MiR100's 1.5 m/s; 0.5 rad/s of yaw; 1.0 rad/s at every joint is about
+half of the UR10e's base and shoulder limits (2.09 rad/s) and a third of the wrists'.
 """
 
 from __future__ import annotations
 
 import dataclasses
 
+import jax
+import jax.numpy as jnp
 import numpy as np
 
 from jaxwbc.control.robot import N_JOINTS, N_WHEELS
@@ -26,9 +36,14 @@ from jaxwbc.errors import ConfigError
 
 @dataclasses.dataclass(frozen=True)
 class SpeedProfile:
+    """Limits of a profile; `None`: no limit of this profile (the Params' box remains)."""
+
     name: str
-    base_speed: float | None  # m/s at the wheels' rim; None: the Params' own box
-    joint_speed: float | None  # rad/s at every joint; None: the Params' own box
+    base_speed: float | None  # m/s at the wheels' rim
+    joint_speed: float | None  # rad/s at every joint
+    yaw_rate: float | None  # rad/s of the base
+    tool_speed: float | None  # m/s of the tool point
+    end_speed: float | None  # m/s of the plank's far end
 
     def params(self, params, robot):
         """`params` with the QP's speed box no looser than this profile."""
@@ -54,8 +69,15 @@ class SpeedProfile:
 
 
 PROFILES = {
-    "collaborative": SpeedProfile("collaborative", base_speed=0.6, joint_speed=1.0),
-    "full": SpeedProfile("full", base_speed=None, joint_speed=None),
+    "collaborative": SpeedProfile(
+        "collaborative",
+        base_speed=0.6,
+        joint_speed=1.0,
+        yaw_rate=0.5,
+        tool_speed=1.2,
+        end_speed=1.2,
+    ),
+    "full": SpeedProfile("full", None, None, None, None, None),
 }
 
 
@@ -65,10 +87,44 @@ def get(name: str) -> SpeedProfile:
     return PROFILES[name]
 
 
-def guard(command: Command, limits: np.ndarray) -> tuple[Command, bool]:
-    """The command scaled as a whole so that no drive exceeds its limit; True if scaled."""
-    u = command.vector()
-    ratio = float(np.max(np.abs(u) / limits))
-    if ratio <= 1.0 + 1e-9:
-        return command, False
-    return Command.from_vector(u / ratio), True
+@jax.jit
+def point_speeds(robot, base_pose, q_arm, qdot) -> jax.Array:
+    """(2,) m/s: the tool point's and the plank's far end's speeds under `qdot`."""
+    from jaxwbc.control import kinematics
+    from jaxwbc.sim.kinematic_plant import far_end
+
+    kin, offset = far_end(robot, base_pose, q_arm)
+    v_tool = kin.jacobian[:3] @ qdot
+    v_end = kinematics.offset_point_jacobian(kin.jacobian, offset) @ qdot
+    return jnp.stack([jnp.linalg.norm(v_tool), jnp.linalg.norm(v_end)])
+
+
+class Guard:
+    """The last line before the drives (see the module docstring)."""
+
+    def __init__(self, profile: SpeedProfile, params, robot):
+        self.profile, self.robot = profile, robot
+        self.drive_limits = profile.limits(params, robot)
+        self._cartesian = profile.tool_speed is not None or profile.end_speed is not None
+
+    def ratio(self, command: Command, reading) -> float:
+        """How far over its limits the command is (<= 1: within them)."""
+        u = command.vector()
+        ratio = float(np.max(np.abs(u) / self.drive_limits))
+        r, L = float(self.robot.wheel_radius), float(self.robot.wheel_separation)
+        if self.profile.yaw_rate is not None:
+            yaw = r * (u[1] - u[0]) / L
+            ratio = max(ratio, abs(yaw) / self.profile.yaw_rate)
+        if self._cartesian and reading is not None:
+            tool, end = np.asarray(point_speeds(self.robot, reading.base_pose, reading.q_arm, u))
+            for speed, limit in ((tool, self.profile.tool_speed), (end, self.profile.end_speed)):
+                if limit is not None:
+                    ratio = max(ratio, float(speed) / limit)
+        return ratio
+
+    def __call__(self, command: Command, reading) -> tuple[Command, bool]:
+        """The command scaled as a whole to meet every limit; True if it was scaled."""
+        ratio = self.ratio(command, reading)
+        if ratio <= 1.0 + 1e-9:
+            return command, False
+        return Command.from_vector(command.vector() / ratio), True

@@ -1,8 +1,10 @@
 """The watchdogs: named safety rules, the ramp to zero, and the latch.
 
-Every rule has a name (the `rule` of its `/jaxwbc/event`), a threshold in
-`WatchdogConfig` (a `[watchdog]` TOML table for `jaxwbc run --watchdog FILE`), and a
-test that injects the fault it exists for (`jaxwbc.deploy.faults.RULE`):
+Every rule has a name (the `rule` of its `/jaxwbc/event`) and a threshold in
+`WatchdogConfig` (a `[watchdog]` TOML table for `jaxwbc run --watchdog FILE`); the
+tests inject the fault each sensor and link rule exists for (`jaxwbc.deploy.faults.RULE`),
+a slow or NaN-returning controller for `deadline` and `controller-fault`, and synthetic
+readings for `grip-lost` (see its limit below):
 
 | rule | trips when |
 |---|---|
@@ -14,6 +16,7 @@ test that injects the fault it exists for (`jaxwbc.deploy.faults.RULE`):
 | command-ack | commands sent longer than its bound after the last one the drives applied |
 | comm-loss | reads or sends failing for longer than `comm_timeout` |
 | deadline | `deadline_misses` consecutive cycles whose step + I/O ended past the period |
+|  | (a stall that loses whole periods counts each one) |
 | controller-fault | `controller_faults` consecutive steps with the controller's fault flag |
 
 The grip rule's limit: the sensed force is not the person's pull, it also carries the
@@ -34,6 +37,7 @@ which is refused while any rule still trips.
 
 from __future__ import annotations
 
+import bisect
 import collections
 import dataclasses
 import math
@@ -110,6 +114,7 @@ class Watchdog:
         self.config = config.resolved(period)
         self._forces: collections.deque[tuple[float, float]] = collections.deque()
         self._filtered = 0.0
+        self._period = period
         self._alpha = 1.0 - math.exp(-period / self.config.grip_filter)
         self._misses = 0
         self._faults = 0
@@ -129,8 +134,14 @@ class Watchdog:
             self._last_send = now
             self._sent.append(now)
 
-    def note_cycle(self, missed: bool) -> None:
-        self._misses = self._misses + 1 if missed else 0
+    def note_cycle(self, missed: bool, periods_lost: int = 0) -> None:
+        """One cycle's deadline: a stall that loses whole periods counts each of them, so
+        one long stall trips as surely as several late cycles."""
+        self._misses = self._misses + 1 + periods_lost if missed or periods_lost else 0
+
+    def clear_counts(self) -> None:
+        """Forget consecutive misses and faults: a trip has stopped what caused them."""
+        self._misses = self._faults = 0
 
     def note_controller(self, fault: bool) -> None:
         self._faults = self._faults + 1 if fault else 0
@@ -141,10 +152,8 @@ class Watchdog:
 
     def _newest_send_before(self, stamp: float) -> float:
         """The newest successful send at or before `stamp` (-inf if none)."""
-        for sent in reversed(self._sent):
-            if sent <= stamp:
-                return sent
-        return -math.inf
+        index = bisect.bisect_right(self._sent, stamp)  # send times only increase
+        return self._sent[index - 1] if index else -math.inf
 
     def check(self, now: float, reading: Reading | None) -> list[tuple[str, str]]:
         c = self.config
@@ -169,6 +178,9 @@ class Watchdog:
             age = now - reading.stamps[sensor]
             if not age <= bound:
                 trips.append((f"stale-{sensor}", f"{sensor} {_ms(age)} old > {_ms(bound)}"))
+            elif age < -self._period:  # a stamp on another clock would never look stale
+                trips.append((f"stale-{sensor}", f"{sensor} stamped {_ms(-age)} in the future: "
+                              "not time.perf_counter()"))  # fmt: skip
         if not reading.finite():
             trips.append(("non-finite", "a reading is NaN or infinite"))
             return trips
