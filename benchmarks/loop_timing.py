@@ -6,9 +6,9 @@ period jitter (the wake-up's lateness after each cycle's due time: median, p99, 
 the step + I/O time of a cycle (read, watchdog, controller, speed guard, send: median,
 p99), the deadline misses per 10,000 periods (a cycle whose step + I/O ended past its
 period, plus whole periods skipped), and the simulated robot's physics stalls of more
-than one timestep. The log is written as in `jaxwbc run` (by its writer thread). The watchdogs run with
-their defaults but for `deadline_misses`, raised so that a trip does not end the
-measurement (a trip would stop the controller and make later cycles cheaper).
+than one timestep. The log is written as in `jaxwbc run` (by its writer thread). The
+watchdogs run with thresholds too wide to trip, so that the controller runs in every
+cycle (a trip would latch it and make the later cycles cheaper).
 
 Run: python benchmarks/loop_timing.py [--steps 10000] [--rates 500 1000] [--pin CORE]
 """
@@ -16,7 +16,6 @@ Run: python benchmarks/loop_timing.py [--steps 10000] [--rates 500 1000] [--pin 
 from __future__ import annotations
 
 import argparse
-import dataclasses
 import tempfile
 import time
 from pathlib import Path
@@ -37,7 +36,10 @@ from jaxwbc.deploy.watchdog import WatchdogConfig  # noqa: E402
 
 def measure(artifact: Path, rate: float, steps: int, pin: int | None, folder: Path) -> dict:
     robot = SimRobot("shuttle")
-    config = dataclasses.replace(WatchdogConfig(), deadline_misses=10**9)
+    config = WatchdogConfig(
+        wrench_max_age=10.0, joints_max_age=10.0, base_max_age=10.0, command_ack_max_age=10.0,
+        comm_timeout=10.0, deadline_misses=10**9, controller_faults=10**9,
+    )  # fmt: skip
     log = mcap_log.McapLog(folder / f"loop_{rate:g}.mcap", {"benchmark": True})
     loop = RealTimeLoop(robot, ArtifactBackend(artifact), rate=rate, watchdog=config, log=log,
                         pin=pin)  # fmt: skip
@@ -50,6 +52,7 @@ def measure(artifact: Path, rate: float, steps: int, pin: int | None, folder: Pa
         "work_us": (np.median(work), np.percentile(work, 99)),
         "misses_per_10k": 1e4 * summary.missed / max(1, summary.steps + summary.skipped),
         "trips": sorted({rule for _, rule, _ in summary.trips}),
+        "controller_steps": summary.controller_steps,
         "sim_late": robot.late_steps, "sim_steps": robot.physics_steps,
     }  # fmt: skip
 
@@ -66,15 +69,15 @@ def main() -> None:
         print(f"loop timing, {args.steps} cycles per rate, artifact + simulated robot"
               f"{'' if args.pin is None else f', loop pinned to core {args.pin}'}")  # fmt: skip
         print("| rate | jitter median / p99 / max (us) | step + I/O median / p99 (us) "
-              "| misses per 10k | sim physics late | trips |")  # fmt: skip
-        print("|---:|---:|---:|---:|---:|---|")
+              "| misses per 10k | sim physics stalls | controller steps |")  # fmt: skip
+        print("|---:|---:|---:|---:|---:|---:|")
         for rate in args.rates:
             r = measure(artifact, rate, args.steps, args.pin, folder)
             j, w = r["jitter_us"], r["work_us"]
-            trips = ", ".join(r["trips"]) or "none"
             print(f"| {rate:g} Hz | {j[0]:.0f} / {j[1]:.0f} / {j[2]:.0f} | {w[0]:.0f} / "
                   f"{w[1]:.0f} | {r['misses_per_10k']:.1f} | {r['sim_late']} of "
-                  f"{r['sim_steps']} | {trips} |", flush=True)  # fmt: skip
+                  f"{r['sim_steps']} | {r['controller_steps']} of {r['cycles']} |",
+                  flush=True)  # fmt: skip
             time.sleep(0.5)
 
 
