@@ -1,10 +1,14 @@
-"""Controller-QP benchmark: jaxwbc's solver against OSQP and proxsuite, in one run.
+"""QP benchmark: jaxwbc's solver against DAQP, quadprog, OSQP and proxsuite, in one run.
 
-    python benchmarks/qp.py [--quick] [--count 4096] [--n-cbf 8]
+    python benchmarks/qp.py [--quick] [--count 4096] [--n-cbf 8] [--dense-count 512]
 
-One set of controller-QP instances (`jaxwbc.testing.controller_qps`: nominal,
-slack-dominated, tank-active and masked kinds in equal parts) is solved by
+Two instance sets. First, controller QPs (`jaxwbc.testing.controller_qps`: nominal,
+slack-dominated, tank-active and masked kinds in equal parts), solved by
 
+- DAQP (C, dual active set with LDL' updates; Arnström, Bemporad & Axehill 2022):
+  `daqp.solve` once per QP from Python, the box passed as DAQP's simple bounds, cold
+  (what a Python user calls; its own reported setup + solve time is printed too);
+- quadprog (C/Fortran Goldfarb–Idnani): `quadprog.solve_qp` once per QP, box as rows;
 - OSQP (C, Python API): one problem set up once, then `update` + `solve` per instance,
   warm-started from the previous solution, polishing on, eps_abs = eps_rel = 1e-3
   (OSQP's default) and 1e-6;
@@ -15,19 +19,35 @@ slack-dominated, tank-active and masked kinds in equal parts) is solved by
   included), and `jit(vmap(solve))` at batch 1024 and 4096 (throughput), in float64
   and float32.
 
-Errors are against a tight reference (`polished_reference`: proxsuite, then an exact
-KKT solve on its active set, verified). "exact" counts the
+Second, dense QPs at differential-IK sizes (`jaxwbc.testing.dense_qps`: dense P with
+condition number 1..1e10, two-sided rows, (n, m) in DENSE_SIZES), solved by DAQP,
+quadprog and jaxwbc (proxsuite at eps_abs 1e-9 did not finish 24 of the smallest in two
+minutes, so it is left out) (batch 1 and vmap; max_iter 500, since up to
+n - 1 rows are active and the iteration count exceeds the default 100 on the largest).
+Their reference is the generator's: the KKT system of the planted active set solved
+from the stored data with extended-precision refinement and checked (feasibility,
+multiplier signs, stationarity to 1e-12 relative).
+
+Controller-QP errors are against a tight reference (`polished_reference`: proxsuite,
+then an exact KKT solve on its active set, verified). "exact" counts the
 instances with |x - x_ref|_inf <= tol (1 + |x_ref|_inf), tol = 1e-6 for float64 rows
-and the C solvers, 1e-4 for float32 rows. The ratio is the best C
-solver's time per QP divided by this row's (> 1: faster than the best C solver).
+and the C solvers, 1e-4 for float32 rows. The last column is DAQP's time per QP
+divided by this row's (> 1: faster than DAQP called one QP at a time).
 Timings are the minimum over repeats of time.perf_counter around calls that end in
-block_until_ready, after a warm-up call.
+block_until_ready, after a warm-up call. The C solvers run on one core (they are
+sequential); jaxwbc's batched rows use the XLA CPU thread pool (both cores).
+
+The arithmetic limit printed under each table is the floating-point work of jaxwbc's
+own algorithm per QP (`flops_per_qp`, at the measured mean iteration count) divided by
+the float64 rate of a large matrix product on this machine (numpy, all cores): the time
+a perfectly vectorised implementation of this method would need.
 """
 
 from __future__ import annotations
 
 import argparse
 import contextlib
+import functools
 import os
 import platform
 import time
@@ -36,11 +56,13 @@ from jaxwbc import runtime
 
 runtime.configure()
 
+import daqp  # noqa: E402
 import jax  # noqa: E402
 import jax.numpy as jnp  # noqa: E402
 import numpy as np  # noqa: E402
 import osqp  # noqa: E402
 import proxsuite  # noqa: E402
+import quadprog  # noqa: E402
 import scipy.sparse as sparse  # noqa: E402
 
 from jaxwbc import testing  # noqa: E402
@@ -109,6 +131,51 @@ def _kkt_polish(P, q, A, l, u, x0, near):
     grad = np.abs(P @ x + q + A_s.T @ y).max()
     stat = grad <= 1e-9 * (1 + np.abs(q).max() + np.abs(y).max(initial=0.0))
     return x if (feas and signs and stat) else None
+
+
+DAQP_INF = 1e30  # DAQP's own "infinite" bound
+
+
+def daqp_solve(problems, box=None):
+    """DAQP, one `daqp.solve` per QP (the box, if given, as DAQP's simple bounds).
+
+    Returns (x, wall time of the calls, DAQP's own setup + solve time summed).
+    """
+    args = []
+    for i, (P, q, A, l, u) in enumerate(problems):
+        lo, hi = l, u
+        if box is not None:
+            lo, hi = np.concatenate([box[0][i], l]), np.concatenate([box[1][i], u])
+        lo = np.ascontiguousarray(np.clip(lo, -DAQP_INF, DAQP_INF))
+        hi = np.ascontiguousarray(np.clip(hi, -DAQP_INF, DAQP_INF))
+        args.append((np.ascontiguousarray(P), q, np.ascontiguousarray(A), hi, lo))
+    xs = np.zeros((len(problems), problems[0][1].shape[0]))
+    own = 0.0
+    start = time.perf_counter()
+    for i, a in enumerate(args):
+        xs[i], _, _, info = daqp.solve(*a)
+        own += info["setup_time"] + info["solve_time"]
+    return xs, time.perf_counter() - start, own
+
+
+def quadprog_solve(problems):
+    """quadprog (Goldfarb–Idnani), one `solve_qp` per QP; two-sided rows as two rows."""
+    args = []
+    for P, q, A, l, u in problems:
+        eq = np.isfinite(l) & (l == u)
+        lo = np.isfinite(l) & ~eq
+        hi = np.isfinite(u) & ~eq
+        C = np.concatenate([A[eq], A[lo], -A[hi]]).T
+        b = np.concatenate([l[eq], l[lo], -u[hi]])
+        args.append((P, -q, np.ascontiguousarray(C), b, int(eq.sum())))
+    xs = np.zeros((len(problems), problems[0][1].shape[0]))
+    start = time.perf_counter()
+    for i, a in enumerate(args):
+        try:
+            xs[i] = quadprog.solve_qp(*a)[0]
+        except ValueError:  # "constraints are inconsistent" / "matrix G is not positive definite"
+            xs[i] = np.nan
+    return xs, time.perf_counter() - start
 
 
 def proxsuite_solve(problems, eps_abs, warm):
@@ -205,11 +272,13 @@ def best_of(fn, repeats):
     return best
 
 
-def jax_rows(data, dtype, repeats, latency_count):
-    args = [jnp.asarray(v, dtype) for v in data[:7]]
-    count = len(data.q)
+def jax_rows(data, dtype, repeats, latency_count, options=qp.Options(), batches=(1024, 4096)):  # noqa: B008
+    """jaxwbc rows: jitted at batch 1 (one call per instance), and vmapped."""
+    args = [jnp.asarray(v, dtype) for v in data]
+    count = len(args[1])
     rows = []
-    single = jax.jit(qp.solve)
+    solve = functools.partial(qp.solve, options=options)
+    single = jax.jit(solve)
     instances = [[a[i] for a in args] for i in range(min(latency_count, count))]
 
     def run_single():
@@ -220,8 +289,8 @@ def jax_rows(data, dtype, repeats, latency_count):
     t = best_of(run_single, repeats) / len(instances)
     xs = np.stack([np.asarray(single(*one).x) for one in instances])
     rows.append((f"jaxwbc jit, batch 1 ({jnp.dtype(dtype).name})", t, xs, slice(0, len(instances))))
-    batched = jax.jit(jax.vmap(qp.solve))
-    for batch in (1024, 4096):
+    batched = jax.jit(jax.vmap(solve))
+    for batch in batches:
         if batch > count:
             continue
         part = [a[:batch] for a in args]
@@ -229,42 +298,103 @@ def jax_rows(data, dtype, repeats, latency_count):
         sol = batched(*part)
         status = np.asarray(sol.status)
         name = f"jaxwbc vmap, batch {batch} ({jnp.dtype(dtype).name})"
-        rows.append((name, t, np.asarray(sol.x), slice(0, batch), status))
+        its = np.asarray(sol.iterations)
+        rows.append((name, t, np.asarray(sol.x), slice(0, batch), status, its))
     return rows
 
 
-def main():
-    parser = argparse.ArgumentParser(description=__doc__.split("\n")[0])
-    parser.add_argument("--quick", action="store_true", help="1024 instances, fewer repeats")
-    parser.add_argument("--count", type=int, default=4096)
-    parser.add_argument("--n-cbf", type=int, default=8)
-    parser.add_argument("--seed", type=int, default=0)
-    args = parser.parse_args()
-    count = 1024 if args.quick else args.count
-    repeats = 2 if args.quick else 5
+def flops_per_qp(n, m, nb, iterations, dense, refine_steps=2):
+    """Floating-point operations of jaxwbc's method on one QP (multiply-adds count 2).
 
+    Setup: the scaling by sqrt(P) (diagonal) or a Cholesky factor (n^3/3, A L^-T, z0,
+    and the back-substitution of x); each iteration: the row check C z, the projected
+    direction through the (K, K) inverse of the working-set Gram matrix (K = min(m, n)
+    slots) and its rank-one update; the refinement steps and the final row check.
+    """
+    k = min(m, n)
+    setup = n**3 / 3 + m * n**2 + 2 * n**2 if dense else 2 * m * n
+    step = 2 * m * n + 4 * k * n + 5 * k**2 + (2 * k**2 if nb else 0) + 6 * n + 3 * (k + nb) + 5 * m
+    refine = refine_steps * (4 * k * n + 2 * k**2) + 2 * m * n
+    return setup + iterations * step + refine
+
+
+def machine_flops():
+    """Float64 flop rate of a large matrix product (numpy, all cores), best of 3."""
+    a = np.random.default_rng(0).standard_normal((1500, 1500))
+    best = np.inf
+    for _ in range(3):
+        start = time.perf_counter()
+        a @ a
+        best = min(best, time.perf_counter() - start)
+    return 2 * 1500**3 / best
+
+
+def print_table(rows, x_ref, daqp_time):
+    ref_scale = 1.0 + np.abs(x_ref).max(1)
+    print("| solver | us / QP | QPs / s | max err vs ref | exact | DAQP / this |")
+    print("|---|---:|---:|---:|---:|---:|")
+    for row in rows:
+        name, t, xs, sel = row[:4]
+        err = np.abs(np.asarray(xs, np.float64) - x_ref[sel]).max(1)
+        err = np.where(np.isnan(err), np.inf, err)
+        tol = 1e-4 if "float32" in name else 1e-6
+        exact = np.mean(err <= tol * ref_scale[sel])
+        print(
+            f"| {name} | {t * 1e6:.1f} | {1.0 / t:,.0f} | {err.max():.1e} | "
+            f"{100 * exact:.1f}% | {daqp_time / t:.2f} |"
+        )
+
+
+def print_limit(rows, n, m, nb, dense, rate):
+    its = [r[5].mean() for r in rows if len(r) > 5 and "float64" in r[0]]
+    if not its:
+        return
+    flops = flops_per_qp(n, m, nb, its[-1], dense)
+    batched = min(r[1] for r in rows if len(r) > 5 and "float64" in r[0])
+    print(
+        f"\nArithmetic limit: {flops / 1e3:.1f} kflop per QP (mean {its[-1]:.1f} iterations) "
+        f"at {rate / 1e9:.1f} Gflop/s (large float64 matmul, all cores) = "
+        f"{flops / rate * 1e6:.2f} us/QP; best batched jaxwbc float64 row: "
+        f"{batched * 1e6:.1f} us/QP "
+        f"({batched * rate / flops:.0f}x the limit)."
+    )
+
+
+def best_c_rows(fns, repeats, count):
+    rows, times = [], {}
+    for name, fn in fns:
+        best = (None, np.inf, 0.0)
+        for _ in range(max(1, repeats // 2)):
+            out = fn()
+            best = min(best, out, key=lambda b: b[1])
+        times[name] = best[1] / count
+        rows.append((name, best[1] / count, best[0], slice(0, count)))
+        if name.startswith("DAQP"):
+            times["DAQP own"] = best[2] / count
+    return rows, times
+
+
+def controller_table(args, repeats, rate):
+    count = args.count
     data = testing.controller_qps(args.seed, count, n_cbf=args.n_cbf)
     problems = stacked(data)
     x_ref, verified = polished_reference(problems)
-    ref_scale = 1.0 + np.abs(x_ref).max(1)
-
-    rows = []
-    times = {}
-    for name, fn in (
-        ("OSQP (C), warm, polished, eps 1e-3", lambda: osqp_quiet(problems, 1e-3)),
-        ("OSQP (C), warm, polished, eps 1e-6", lambda: osqp_quiet(problems, 1e-6)),
-        ("proxsuite dense (C++), warm", lambda: proxsuite_solve(problems, 1e-9, True)),
-        ("proxsuite dense (C++), cold", lambda: proxsuite_solve(problems, 1e-9, False)),
-    ):
-        best = (np.inf, None)
-        for _ in range(max(1, repeats // 2)):
-            xs, t = fn()
-            best = min(best, (t, xs), key=lambda b: b[0])
-        times[name] = best[0] / count
-        rows.append((name, best[0] / count, best[1], slice(0, count)))
-    best_c = min(times.values())
+    box = (data.lb, data.ub)
+    plain = [(np.diag(data.P[i]), data.q[i], data.A[i], data.l[i], data.u[i]) for i in range(count)]
+    rows, times = best_c_rows(
+        (
+            ("DAQP (C), one daqp.solve per QP", lambda: daqp_solve(plain, box)),
+            ("quadprog (C), one solve_qp per QP", lambda: quadprog_solve(problems)),
+            ("OSQP (C), warm, polished, eps 1e-3", lambda: (*osqp_quiet(problems, 1e-3), 0)),
+            ("OSQP (C), warm, polished, eps 1e-6", lambda: (*osqp_quiet(problems, 1e-6), 0)),
+            ("proxsuite dense (C++), warm", lambda: (*proxsuite_solve(problems, 1e-9, True), 0)),
+            ("proxsuite dense (C++), cold", lambda: (*proxsuite_solve(problems, 1e-9, False), 0)),
+        ),
+        repeats,
+        count,
+    )
     for dtype in (jnp.float64, jnp.float32):
-        rows += jax_rows(data, dtype, repeats, latency_count=min(count, 512))
+        rows += jax_rows(data[:7], dtype, repeats, latency_count=min(count, 512))
 
     kind = data.kind
     n_slack = int(np.sum(kind == testing.CONTROLLER_KINDS.index("slack")))
@@ -276,20 +406,67 @@ def main():
         f"{n_slack} slack-dominated, {n_tank} tank-active), {platform.processor() or 'cpu'}, "
         f"jax {jax.__version__}; reference KKT-verified on {100 * verified:.1f}%\n"
     )
-    print("| solver | us / QP | QPs / s | max err vs ref | exact | best C / this |")
-    print("|---|---:|---:|---:|---:|---:|")
-    for row in rows:
-        name, t, xs, sel = row[:4]
-        err = np.abs(np.asarray(xs, np.float64) - x_ref[sel]).max(1)
-        tol = 1e-4 if "float32" in name else 1e-6
-        exact = np.mean(err <= tol * ref_scale[sel])
-        print(
-            f"| {name} | {t * 1e6:.1f} | {1.0 / t:,.0f} | {err.max():.1e} | "
-            f"{100 * exact:.1f}% | {best_c / t:.2f} |"
-        )
+    print_table(rows, x_ref, times[rows[0][0]])
+    print(
+        f"\nDAQP's own setup + solve time: {times['DAQP own'] * 1e6:.1f} us/QP "
+        "(the rest of its row is the Python call)."
+    )
     statuses = [r[4] for r in rows if len(r) > 4]
     solved = np.mean(np.concatenate(statuses) == qp.SOLVED)
-    print(f"\njaxwbc status SOLVED on {100 * solved:.1f}% of the batched solves.")
+    print(f"jaxwbc status SOLVED on {100 * solved:.1f}% of the batched solves.")
+    print_limit(rows, n, data.A.shape[1], n, False, rate)
+
+
+def dense_table(args, repeats, rate, n, m):
+    count = args.dense_count
+    data = testing.dense_qps(args.seed, count, n, m)
+    problems = [tuple(v[i] for v in data[:5]) for i in range(count)]
+    rows, times = best_c_rows(
+        (
+            ("DAQP (C), one daqp.solve per QP", lambda: daqp_solve(problems)),
+            ("quadprog (C), one solve_qp per QP", lambda: quadprog_solve(problems)),
+        ),
+        repeats,
+        count,
+    )
+    options = qp.Options(max_iter=500)
+    rows += jax_rows(
+        data[:5], jnp.float64, repeats, min(count, 64), options=options, batches=(count,)
+    )
+    print(
+        f"\n{count} dense QPs, n = {n}, m = {m} (cond(P) 1..1e10, up to {min(n, m) - 1} rows "
+        f"active); reference KKT-verified on {100 * data.verified.mean():.1f}%\n"
+    )
+    print_table(rows, data.x, times[rows[0][0]])
+    status = rows[-1][4]
+    ill = data.cond[: len(status)] >= 1e10
+    err = np.abs(rows[-1][2] - data.x).max(1) / (1.0 + np.abs(data.x).max(1))
+    print(
+        f"\njaxwbc vmap: SOLVED on {100 * np.mean(status == qp.SOLVED):.1f}%; relative error "
+        f"max {err.max():.1e} (cond(P) < 1e10: {err[~ill].max():.1e}; = 1e10: "
+        f"{err[ill].max():.1e}). DAQP's own setup + solve: {times['DAQP own'] * 1e6:.1f} us/QP."
+    )
+    print_limit(rows, n, m, 0, True, rate)
+
+
+def main():
+    parser = argparse.ArgumentParser(description=__doc__.split("\n")[0])
+    parser.add_argument("--quick", action="store_true", help="1024 + 128 instances, fewer repeats")
+    parser.add_argument("--count", type=int, default=None, help="controller QPs (4096)")
+    parser.add_argument("--dense-count", type=int, default=None, help="per size (512)")
+    parser.add_argument("--n-cbf", type=int, default=8)
+    parser.add_argument("--seed", type=int, default=0)
+    parser.add_argument("--only", choices=("controller", "dense"), default=None)
+    args = parser.parse_args()
+    args.count = args.count or (1024 if args.quick else 4096)
+    args.dense_count = args.dense_count or (128 if args.quick else 512)
+    repeats = 2 if args.quick else 5
+    rate = machine_flops()
+    if args.only != "dense":
+        controller_table(args, repeats, rate)
+    if args.only != "controller":
+        for n, m in testing.DENSE_SIZES:
+            dense_table(args, repeats, rate, n, m)
 
 
 if __name__ == "__main__":

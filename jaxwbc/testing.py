@@ -14,6 +14,9 @@ Pure numpy, deterministic from a seed. Two families:
   its slack is positive and its multiplier ~ 2 lam delta ~ 1e4..1e5), "tank" (the
   admittance velocity would drain the tank: the tank row binds), "masked" (some CBF
   rows switched off as l = -inf, u = +inf).
+- `dense_qps`: general dense positive-definite QPs with two-sided inequality rows at the
+  sizes of differential IK (n joints, m rows), conditioning of P from 1 to 1e10, the
+  active set planted and the reference solved from the stored data (`kkt_reference`).
 """
 
 from __future__ import annotations
@@ -24,11 +27,15 @@ import numpy as np
 
 __all__ = [
     "CONTROLLER_KINDS",
+    "DENSE_SIZES",
     "PLANTED_KINDS",
     "QDOT_MAX",
     "ControllerQPs",
+    "DenseQPs",
     "PlantedQPs",
     "controller_qps",
+    "dense_qps",
+    "kkt_reference",
     "planted_qps",
     "small_sweep_spec",
     "stacked_form",
@@ -221,3 +228,112 @@ def stacked_form(P, q, A, l, u, lb, ub):
     boxed = np.isfinite(lb) | np.isfinite(ub)
     A = np.concatenate([A, np.eye(n)[boxed]])
     return P, q, A, np.concatenate([l, lb[boxed]]), np.concatenate([u, ub[boxed]])
+
+
+DENSE_SIZES = ((6, 24), (18, 48), (33, 108))
+"""(n, m) of the dense set: the differential IK of a 6-joint arm with position, velocity
+and acceleration rows, an 18-joint and a 33-joint (humanoid-class) robot."""
+
+
+class DenseQPs(NamedTuple):
+    """A batch of dense QPs with a verified reference; leading axis = instance."""
+
+    P: np.ndarray  # (b, n, n) symmetric positive definite
+    q: np.ndarray  # (b, n)
+    A: np.ndarray  # (b, m, n)
+    l: np.ndarray  # (b, m), -inf allowed
+    u: np.ndarray  # (b, m), +inf allowed
+    x: np.ndarray  # (b, n) reference minimiser of the stored (rounded) data
+    y: np.ndarray  # (b, m) reference multipliers (OSQP sign: P x + q + A'y = 0)
+    cond: np.ndarray  # (b,) condition number of P
+    verified: np.ndarray  # (b,) bool: the reference passed the KKT check
+
+
+def dense_qps(seed: int, batch: int, n: int, m: int, cond_max: float = 1e10) -> DenseQPs:
+    """`batch` dense QPs of size (n, m), the condition number of P log-spaced 1..cond_max.
+
+    P = Q diag(e) Q' with e log-spaced from 1 to cond (cond cycling through
+    logspace(0, log10 cond_max, 6) over the instances), rows of A Gaussian with norms
+    spread over a decade, up to min(n, m) - 1 rows planted active (either side,
+    multipliers 0.1..10 times |P|^(1/2)), the inactive rows with gaps 0.1..1 from the
+    planted point and a fifth of the bounds infinite. The planted point solves the data
+    only up to the rounding of q, so the reference is recomputed from the stored data
+    on the planted active set (`kkt_reference`) and verified.
+    """
+    rng = np.random.default_rng(seed)
+    conds = np.logspace(0.0, np.log10(cond_max), 6)
+    out = {k: [] for k in ("P", "q", "A", "l", "u")}
+    cond_of = np.empty(batch)
+    active = []
+    for i in range(batch):
+        cond = conds[i % len(conds)]
+        Q = np.linalg.qr(rng.standard_normal((n, n)))[0]
+        P = (Q * np.logspace(0.0, np.log10(cond), n)[rng.permutation(n)]) @ Q.T
+        P = 0.5 * (P + P.T)
+        A = rng.standard_normal((m, n)) * 10.0 ** rng.uniform(-0.5, 0.5, (m, 1))
+        n_act = rng.integers(0, min(n, m))
+        act = rng.permutation(m)[:n_act]
+        x = rng.uniform(-1.0, 1.0, n)
+        ax = A @ x
+        y = np.zeros(m)
+        y[act] = rng.choice([-1.0, 1.0], n_act) * 10.0 ** rng.uniform(-1, 1, n_act)
+        y *= np.sqrt(cond)
+        lo = ax - rng.uniform(0.1, 1.0, m)
+        hi = ax + rng.uniform(0.1, 1.0, m)
+        lo[rng.random(m) < 0.2] = -np.inf
+        hi[rng.random(m) < 0.2] = np.inf
+        lo[act] = np.where(y[act] < 0, ax[act], lo[act])
+        hi[act] = np.where(y[act] < 0, hi[act], ax[act])
+        q = -P @ x - A.T @ y
+        for k, v in zip(("P", "q", "A", "l", "u"), (P, q, A, lo, hi), strict=True):
+            out[k].append(v)
+        cond_of[i] = cond
+        active.append(np.where(y < 0, -1, np.where(y > 0, 1, 0)))
+    arr = {k: np.stack(v) for k, v in out.items()}
+    refs = [kkt_reference(*(arr[k][i] for k in out), active[i]) for i in range(batch)]
+    x_ref, y_ref, ok = (np.stack(v) for v in zip(*refs, strict=True))
+    return DenseQPs(**arr, x=x_ref, y=y_ref, cond=cond_of, verified=ok)
+
+
+def kkt_reference(P, q, A, l, u, active, tol: float = 1e-12):
+    """The exact KKT point of one QP on a given active set, checked.
+
+    Solves [[P, A_S'], [A_S, 0]] (x, y_S) = (-q, b_S) by LU in float64 with iterative
+    refinement whose residuals are computed in extended precision (np.longdouble), so
+    the result is the solution of the stored data to about float64 rounding whenever
+    cond(K) * 1e-16 < 1. Then checks, in extended precision: every row within
+    tol (1 + |A x|) of its bounds, every multiplier on the side of its bound, and
+    stationarity |P x + q + A'y| <= tol (|P| |x| + |q| + |A'| |y|) (a backward-error test).
+
+    Args:
+        P, q, A, l, u: one QP in OSQP form (float64, P dense).
+        active: (m,) int: -1 active at l, +1 at u, 0 inactive.
+        tol: relative tolerance of the check.
+
+    Returns:
+        (x (n,), y (m,), verified (bool)).
+    """
+    ext = np.longdouble
+    n = q.shape[0]
+    on = active != 0
+    A_s = A[on]
+    b_s = np.where(active < 0, l, u)[on]
+    k = A_s.shape[0]
+    K = np.block([[P, A_s.T], [A_s, np.zeros((k, k))]])
+    rhs = np.concatenate([-q, b_s])
+    K_ext, rhs_ext = K.astype(ext), rhs.astype(ext)
+    sol = np.linalg.solve(K, rhs).astype(ext)
+    for _ in range(4):
+        res = rhs_ext - K_ext @ sol
+        sol = sol + np.linalg.solve(K, res.astype(np.float64)).astype(ext)
+    x, y_s = sol[:n], sol[n:]
+    y = np.zeros(A.shape[0], ext)
+    y[on] = y_s
+    ax = A.astype(ext) @ x
+    slack = tol * (1 + np.abs(ax))
+    feasible = np.all(ax >= l - slack) and np.all(ax <= u + slack)
+    signs = np.all(np.where(active < 0, y <= 0, y >= 0) | (l == u))
+    grad = P.astype(ext) @ x + q + A.T.astype(ext) @ y
+    scale = np.abs(P) @ np.abs(x) + np.abs(q) + np.abs(A.T) @ np.abs(y)
+    stationary = np.all(np.abs(grad) <= tol * scale)
+    return x.astype(np.float64), y.astype(np.float64), bool(feasible and signs and stationary)

@@ -4,7 +4,10 @@ Float64 tolerances are the issue's (1e-8 on planted solutions and KKT residuals,
 against the reference on controller QPs). Float32 tolerances are what the solver
 reaches (see benchmarks/README_qp.md): 1e-4 relative on planted QPs without nearly
 parallel rows; on controller QPs 1e-7 median and 98% within 1e-4, but slack-dominated
-instances can be flagged INACCURATE or be off by up to ~0.2.
+instances can be flagged INACCURATE or be off by up to ~0.2. Dense IK-sized QPs
+(`testing.dense_qps`, m > n: the slotted working set): 1e-8 relative against the
+verified reference up to cond(P) = 1e8; at 1e10 what the solver reaches is asserted
+(see the test).
 """
 
 import functools
@@ -155,6 +158,74 @@ def test_controller_float32(controller):
     assert rel[ok & ~slack].max() <= 1e-2
     assert rel[ok & slack].max() <= 0.5
     assert np.all(np.isfinite(sol32.x))
+
+
+DENSE_OPTIONS = qp.Options(max_iter=300)
+
+
+@pytest.fixture(scope="module")
+def dense():
+    """Dense QPs at the two smaller IK sizes (slotted: m > n), with their references."""
+    out = []
+    for n, m in testing.DENSE_SIZES[:2]:
+        data = testing.dense_qps(5, 60, n, m)
+        assert data.verified.all()
+        sol = _batched(DENSE_OPTIONS)(*(jnp.asarray(v) for v in data[:5]))
+        out.append((data, jax.tree.map(np.asarray, sol)))
+    return out
+
+
+def test_dense_ik_sized_against_reference(dense):
+    for data, sol in dense:
+        rel = np.abs(sol.x - data.x).max(1) / (1.0 + np.abs(data.x).max(1))
+        ok = data.cond <= 1e8
+        assert np.all(sol.status[ok] == qp.SOLVED)
+        assert rel[ok].max() <= 1e-8, rel[ok].max()
+        res = kkt_residual(data.P, data.q, data.A, data.l, data.u, sol.x, sol.y)
+        assert res[ok].max() <= 1e-8
+        # cond(P) = 1e10 with up to n - 1 active rows: the Gram matrix of the working set
+        # in the scaled space reaches ~1e12 and the rank-one updates of its inverse drift;
+        # most instances are still exact, the worst is off by ~1e-3 (DAQP, which updates
+        # an LDL' factor instead: ~1e-8).
+        ill = ~ok
+        assert np.median(rel[ill]) <= 1e-8
+        assert rel[ill].max() <= 1e-2
+        assert np.all(np.isfinite(sol.x))
+
+
+def test_dense_batch1_vmap_and_warm_start_agree(dense):
+    data, sol = dense[1]
+    solve = jax.jit(functools.partial(qp.solve, options=DENSE_OPTIONS))
+    for i in (0, 1, 2):
+        one = [jnp.asarray(v[i]) for v in data[:5]]
+        single = solve(*one)
+        np.testing.assert_allclose(single.x, sol.x[i], atol=1e-12)
+        np.testing.assert_array_equal(single.active, sol.active[i])
+        warm = solve(*one, warm_start=single)
+        assert int(warm.status) == qp.SOLVED
+        assert int(warm.iterations) == 0
+        np.testing.assert_allclose(warm.x, sol.x[i], atol=1e-9 * (1 + np.abs(sol.x[i]).max()))
+
+
+def test_dense_gradients_match_finite_differences(dense):
+    data, sol = dense[0]
+    # A well-conditioned instance (cond(P) = 1) with several active rows.
+    i = int(np.argmax((data.cond == 1.0) * (sol.active != 0).sum(1)))
+    assert (sol.active[i] != 0).sum() >= 2
+    P, q, A, l, u = (jnp.asarray(v[i]) for v in data[:5])
+    w = jnp.linspace(-1.0, 1.0, q.shape[0])
+
+    @jax.jit
+    def loss(P, q, A, l, u):
+        return jnp.dot(w, qp.solve(P, q, A, l, u, options=DENSE_OPTIONS).x)
+
+    finite_l = jnp.where(jnp.isfinite(l), l, 0.0)
+    finite_u = jnp.where(jnp.isfinite(u), u, 0.0)
+
+    def bounded(P, q, A, fl, fu):
+        return loss(P, q, A, jnp.where(jnp.isfinite(l), fl, l), jnp.where(jnp.isfinite(u), fu, u))
+
+    check_grads(bounded, (P, q, A, finite_l, finite_u), order=1, modes=["rev"], eps=1e-6)
 
 
 def test_box_equals_stacked_rows(controller):

@@ -40,14 +40,22 @@ partial step and drops the working-set row whose multiplier reaches zero first; 
 that is linearly dependent on the working set is traded in by dual steps only. The
 invariant is z = z0 + C' lam + lam_box with dual-feasible multipliers. Box rows of the
 working set fix coordinates; the general rows restricted to the free coordinates, Ĉ,
-enter through M = (Ĉ Ĉ')^{-1}, kept as an (m, m) matrix indexed by row, and each of the
-four moves (add/drop a row, fix/free a coordinate) is one symmetric rank-one update of
-M (bordering, Schur downdate, Sherman–Morrison). One iteration is O(m n + m^2) work
-with fixed shapes and no factorisation. A final iterative refinement of the working-set
-system (y += M (b_S - C_S z), a step kept only where it does not grow the residual)
-removes the rounding drift of the updates, so in float64 the result is exact to ~1e-10
-whatever the size of the multipliers (slack-dominated rows of the controller QP have
-multipliers ~1e5, where first-order methods fail).
+enter through M = (Ĉ Ĉ')^{-1}, kept as a (K, K) matrix over K = min(m, n) slots, and
+each of the four moves (add/drop a row, fix/free a coordinate) is one symmetric
+rank-one update of M (bordering, Schur downdate, Sherman–Morrison). With m <= n slot s
+is row s; with m > n (IK-sized problems: at most n rows can be independent) an added
+row takes the first empty slot and its normal is copied into the slot, so M is (n, n)
+instead of (m, m). One iteration is O(m n + K n + K^2) work with fixed shapes and no
+factorisation (measured on dense QPs at (n, m) = (6, 24) / (18, 48), batch 240: 4x /
+2.6x faster than the (m, m) form; the controller QP, m = 9 <= n, is unchanged). A
+final iterative refinement of the working-set system (y += M (b_S - C_S z), a step
+kept only where it does not grow the residual) removes the rounding drift of the
+updates, so in float64 the result is exact to ~1e-10 whatever the size of the
+multipliers (slack-dominated rows of the controller QP have multipliers ~1e5, where
+first-order methods fail). The limit of updating an inverse: with a dense P of
+condition 1e10 and nearly n active rows, the scaled Gram matrix reaches ~1e12 and a
+few such instances end on a wrong working set (off by up to ~1e-3, most flagged
+INACCURATE); DAQP, which updates an LDL' factor, stays at ~1e-8 there.
 
 Under `jax.vmap`, a plain batched while loop would run every instance for as many
 iterations as the slowest needs (~3x the mean here). A custom vmap rule instead runs
@@ -111,6 +119,10 @@ INACCURATE = 4
 
 _RUNNING = -1
 _STEPS_PER_REFILL = 3
+_LANE_BYTES = 1 << 20
+"""Cache budget of the lanes' rows and iterates under `vmap`. Measured on the dense
+(33, 108) QPs, batch 128: 16 lanes (~0.7 MiB) 1271 us/QP, 64 lanes 2024, 256 lanes 2982;
+(18, 48): 16 lanes 193, 256 lanes 357. The controller QP (~4 KiB a lane) keeps 256."""
 
 
 @dataclasses.dataclass(frozen=True)
@@ -130,8 +142,9 @@ class Options:
             1e-6 (float32).
         refine_steps: iterative-refinement steps on the final working-set system; None
             means 2 in float64 (enough for ~1e-12) and 5 in float32.
-        lanes: under `jax.vmap`, how many instances are iterated at once (see
-            `_iterate_many`); 128..512 keeps the lane state in cache.
+        lanes: under `jax.vmap`, the most instances iterated at once (see
+            `_iterate_many`); fewer are used where the lanes' data would exceed
+            `_LANE_BYTES` (large m and n), so that it stays in cache.
     """
 
     max_iter: int = 100
@@ -187,15 +200,23 @@ class Solution(NamedTuple):
 class _State(NamedTuple):
     """Goldfarb–Idnani iterate in the scaled space z = L' x.
 
-    m general rows, nb = n box rows (unit normals) or 0. The working set is `act`; its
-    general rows restricted to the free (non-box-active) columns are Ĉ, and M is the
-    inverse of Ĉ Ĉ' embedded in (m, m), zero on rows and columns of inactive rows.
-    z = z0 + C' lam + lam_box holds throughout, with z_F at the box bounds.
+    m general rows, nb = n box rows (unit normals) or 0, and K = min(m, n) slots: at most
+    K general rows of the working set are independent, so they are held in slots. With
+    m <= n slot s is row s (and the slot normals are C itself); with m > n ("slotted")
+    an added row takes the first empty slot s, `srow[s]` says which row it is and `N[s]`
+    holds its normal, so M is (n, n) instead of (m, m). The normals restricted to the
+    free (non-box-active) columns are Ĉ, and M = (Ĉ Ĉ')^{-1} over the slots, zero on the
+    rows and columns of empty slots. z = z0 + N' lam[:K] + lam[K:] holds throughout, with
+    z_F at the box bounds.
     """
 
     z: jax.Array  # (n,) float: current primal point
-    lam: jax.Array  # (m + nb,) float: unsigned multipliers, act * lam <= 0 when dual feasible
-    M: jax.Array  # (m, m) float: (Ĉ Ĉ')^{-1} on the active general rows, 0 elsewhere
+    lam: jax.Array  # (K + nb,) float: unsigned multipliers of the slots, then of the box rows
+    M: jax.Array  # (K, K) float: (Ĉ Ĉ')^{-1} on the occupied slots, 0 elsewhere
+    N: jax.Array  # (K, n) float if slotted: the slots' rows of C (0 if empty); else (0, n)
+    srow: jax.Array  # (K,) int32 if slotted: row held by each slot, -1 if empty; else (0,)
+    sact: jax.Array  # (K + nb,) int32 if slotted: side of each slot's row, then of each
+    #                  box row; else (0,), the entries being the rows (`act`)
     act: jax.Array  # (m + nb,) int32: -1 active at the lower bound, +1 at the upper, 0 not
     p: jax.Array  # () int32: row being added, -1 when a new one is to be chosen
     p_sgn: jax.Array  # () float: +1 adds l <= c'z, -1 adds c'z <= u
@@ -216,12 +237,34 @@ class _Rows(NamedTuple):
     fixed: jax.Array  # (m + nb,) bool: l == u, never dropped
 
 
-def _split(act, m, nb, dtype):
-    """Working-set masks: general rows on, box-fixed columns F, free columns 1 - F."""
-    on = act != 0
-    on_g = on[:m].astype(dtype)
-    n_fix = on[m:].astype(dtype) if nb else None
-    return on, on_g, n_fix
+def _slots(m: int, n: int) -> int:
+    return min(m, n)
+
+
+def _normals(rows: _Rows, st: _State):
+    """The slots' rows of C: C itself unless slotted (m > n)."""
+    return st.N if st.N.shape[0] else rows.C
+
+
+def _entries(st: _State):
+    """Side of each working-set entry (slots, then box rows): `act` unless slotted."""
+    return st.sact if st.N.shape[0] else st.act
+
+
+def _occupied(st: _State, m: int):
+    """(K,) bool: the occupied slots."""
+    return st.srow >= 0 if st.N.shape[0] else st.act[:m] != 0
+
+
+def _slot_gather(v, srow, fill):
+    """v[srow] for the occupied slots, `fill` for the empty ones."""
+    return jnp.where(srow >= 0, v[jnp.clip(srow, 0, v.shape[0] - 1)], fill)
+
+
+def _entry_fixed(rows: _Rows, srow, m, nb):
+    """`rows.fixed` of the working-set entries (slots, then box rows)."""
+    fixed = _slot_gather(rows.fixed[:m], srow, False)
+    return jnp.concatenate([fixed, rows.fixed[m:]]) if nb else fixed
 
 
 def _step(rows: _Rows, z0, *, nb, dep_tol, max_iter, st: _State) -> _State:
@@ -229,11 +272,15 @@ def _step(rows: _Rows, z0, *, nb, dep_tol, max_iter, st: _State) -> _State:
     dtype = z0.dtype
     C = rows.C
     m, n = C.shape
-    r_total = m + nb
+    K = st.M.shape[0]
     inf = jnp.asarray(jnp.inf, dtype)
-    on, on_g, fix = _split(st.act, m, nb, dtype)
-    sgn = -st.act.astype(dtype)
+    on = st.act != 0
+    fix = on[m:].astype(dtype) if nb else None
     free = 1.0 - fix if nb else 1.0
+    occ = _occupied(st, m)
+    slotted = st.N.shape[0] > 0
+    N = _normals(rows, st)
+    sgn = -_entries(st).astype(dtype)
 
     # Choose the most violated row (violation over row norm, so scaling a row does not
     # change the order); rows in the working set are excluded so rounding noise on them
@@ -262,19 +309,23 @@ def _step(rows: _Rows, z0, *, nb, dep_tol, max_iter, st: _State) -> _State:
         c_p = jnp.where(p < m, c_p, (jnp.arange(n) == p - m).astype(dtype))
     n_p = p_sgn * c_p
     b_p = jnp.where(p_sgn > 0, rows.lo[p], -rows.hi[p])
-    n_free = n_p * free
-    ru_g = linalg.mm(st.M, linalg.mm(C, n_free) * on_g)
-    ct_r = linalg.mm(ru_g, C)
+    ru_g = linalg.mm(st.M, linalg.mm(N, n_p * free))
+    ct_r = linalg.mm(ru_g, N)
     d = (n_p - ct_r) * free
     ru = jnp.concatenate([ru_g, fix * (n_p - ct_r)]) if nb else ru_g
     s = linalg.dot(d, d)
+    # A general row needs an empty slot; K independent general rows leave none (and no
+    # row is independent of them then), so this only guards against rounding.
     independent = s > dep_tol * rows.norm[p] ** 2
+    if slotted:
+        independent = independent & (jnp.any(~occ) | (p >= m))
     slack = linalg.dot(n_p, st.z) - b_p
     t2 = jnp.where(independent, -slack / jnp.where(independent, s, 1.0), inf)
     # Partial step: the first inequality multiplier (signed, >= 0) to reach zero.
     r = sgn * ru
     y = sgn * st.lam
-    droppable = (r > 0.0) & on & ~rows.fixed
+    fixed = _entry_fixed(rows, st.srow, m, nb) if slotted else rows.fixed
+    droppable = (r > 0.0) & (sgn != 0.0) & ~fixed
     ratios = jnp.where(droppable, jnp.maximum(y, 0.0) / jnp.where(droppable, r, 1.0), inf)
     k = jnp.argmin(ratios).astype(jnp.int32)
     t1 = ratios[k]
@@ -287,42 +338,57 @@ def _step(rows: _Rows, z0, *, nb, dep_tol, max_iter, st: _State) -> _State:
 
     z = st.z + jnp.where(independent, t, 0.0) * d
     y_p = y_p + t
-    target = jnp.where(add, p, k)
-    hit = jnp.arange(r_total) == target
+    # The entry (slot or box row) that changes: an added general row takes the first
+    # empty slot.
+    add_g = add & (p < m)
+    s_new = jnp.argmax(~occ).astype(jnp.int32) if slotted else p
+    target = jnp.where(add, jnp.where(p < m, s_new, K + p - m), k)
+    hit = jnp.arange(K + nb) == target
     lam = st.lam - t * ru
     lam = jnp.where(hit & add, p_sgn * y_p, jnp.where(hit & drop, 0.0, lam))
 
     # Every case is one symmetric rank-one change of M = (Ĉ Ĉ')^{-1}:
-    #   add row p:     bordering, v = ru_g - sgn_p e_p, coefficient 1/s (ru_g[p] = 0);
+    #   add row p:     bordering, v = ru_g - sgn_p e_s (s its new slot), coefficient 1/s;
     #   add box j:     column j leaves Ĉ (Sherman–Morrison), v = ru_g, coefficient 1/s;
-    #   drop row k:    Schur downdate, v = M e_k, coefficient -1/M_kk;
+    #   drop slot k:   Schur downdate, v = M e_k, coefficient -1/M_kk;
     #   drop box j:    column j joins Ĉ, v = M ĉ_j, coefficient -1/(1 + ĉ_j' M ĉ_j).
-    e_m = jnp.arange(m) == target
-    m_col = st.M[jnp.clip(k, 0, m - 1)]
-    v_add = ru_g - p_sgn * (e_m & (p < m)).astype(dtype)
+    e_k = jnp.arange(K) == target
+    m_col = st.M[jnp.clip(k, 0, K - 1)]
+    v_add = ru_g - p_sgn * (e_k & (p < m)).astype(dtype)
     coef_add = 1.0 / jnp.where(add, s, 1.0)
     if nb:
-        c_hat = C[:, jnp.clip(k - m, 0, n - 1)] * on_g
+        c_hat = N[:, jnp.clip(k - K, 0, n - 1)]
         m_c = linalg.mm(st.M, c_hat)
-        box_drop = k >= m
+        box_drop = k >= K
         v_drop = jnp.where(box_drop, m_c, m_col)
-        den = jnp.where(box_drop, 1.0 + linalg.dot(c_hat, m_c), m_col[jnp.clip(k, 0, m - 1)])
+        den = jnp.where(box_drop, 1.0 + linalg.dot(c_hat, m_c), m_col[jnp.clip(k, 0, K - 1)])
     else:
         v_drop = m_col
         den = m_col[k]
     coef_drop = -1.0 / jnp.where(drop, den, 1.0)
     v = jnp.where(add, v_add, v_drop)
     coef = jnp.where(add, coef_add, jnp.where(drop, coef_drop, 0.0))
-    keep = 1.0 - (e_m & drop).astype(dtype)
+    gone = e_k & drop
+    keep = 1.0 - gone.astype(dtype)
     M = (st.M + coef * v[:, None] * v[None, :]) * keep[:, None] * keep[None, :]
-
+    into = e_k & add_g
     new_side = jnp.where(add, -p_sgn, 0.0).astype(jnp.int32)
+    N, srow, sact = st.N, st.srow, st.sact
+    if slotted:
+        N = jnp.where(into[:, None], c_p[None, :], st.N) * keep[:, None]
+        srow = jnp.where(into, p, jnp.where(gone, -1, st.srow)).astype(jnp.int32)
+        sact = jnp.where(hit & move, new_side, st.sact)
+        row = jnp.where(add, p, jnp.where(k < K, st.srow[jnp.clip(k, 0, K - 1)], m + k - K))
+        hit = jnp.arange(m + nb) == row
     act = jnp.where(hit & move, new_side, st.act)
     status = jnp.where(solved, SOLVED, jnp.where(infeasible, PRIMAL_INFEASIBLE, st.status))
     return _State(
         z=z,
         lam=lam,
         M=M,
+        N=N,
+        srow=srow,
+        sact=sact,
         act=act,
         p=jnp.where(live, jnp.where(add, -1, p), st.p).astype(jnp.int32),
         p_sgn=jnp.where(live, p_sgn, st.p_sgn),
@@ -335,22 +401,25 @@ def _step(rows: _Rows, z0, *, nb, dep_tol, max_iter, st: _State) -> _State:
 def _refine(rows: _Rows, z0, *, st: _State, nb, steps: int) -> _State:
     """Iterative refinement of lam on the working-set system (removes update drift).
 
-    z_F sits on the box bounds, z_free = z0 + (C' lam)_free, and each step solves
-    Ĉ Ĉ' dlam = b_S - C_S z with the maintained inverse.
+    z_F sits on the box bounds, z_free = z0 + (N' lam)_free, and each step solves
+    Ĉ Ĉ' dlam = b_S - N z with the maintained inverse.
     """
     dtype = z0.dtype
-    C = rows.C
-    m = C.shape[0]
-    _, on_g, fix = _split(st.act, m, nb, dtype)
+    m = rows.C.shape[0]
+    K = st.M.shape[0]
+    fix = (st.act[m:] != 0).astype(dtype) if nb else None
+    occ = _occupied(st, m).astype(dtype)
     b = jnp.where(st.act < 0, rows.lo, jnp.where(st.act > 0, rows.hi, 0.0))
-    lam = st.lam[:m]
+    N = _normals(rows, st)
+    b_s = _slot_gather(b[:m], st.srow, 0.0) if st.N.shape[0] else b[:m]
+    lam = st.lam[:K]
 
     def primal(lam):
-        z = z0 + linalg.mm(lam, C)
+        z = z0 + linalg.mm(lam, N)
         return z * (1.0 - fix) + b[m:] * fix if nb else z
 
     def residual(lam):
-        return (b[:m] - linalg.mm(C, primal(lam))) * on_g
+        return (b_s - linalg.mm(N, primal(lam))) * occ
 
     # A step is kept only where it shrinks the residual: with a working set close to
     # dependent (float32, slack-dominated rows) the maintained inverse can be too
@@ -368,11 +437,11 @@ def _refine(rows: _Rows, z0, *, st: _State, nb, steps: int) -> _State:
         res = jnp.where(better, res_c, res)
     z = primal(lam)
     if nb:
-        lam = jnp.concatenate([lam, fix * (z - z0 - linalg.mm(lam, C))])
+        lam = jnp.concatenate([lam, fix * (z - z0 - linalg.mm(lam, N))])
     # Final check of every row at the returned point: a violation 1e3 times the
     # selection threshold means the working-set system was too ill-conditioned for
     # this precision.
-    w = linalg.mm(C, z)
+    w = linalg.mm(rows.C, z)
     w = jnp.concatenate([w, z]) if nb else w
     off = jnp.any((rows.lo - w > 1e3 * rows.thr_lo) | (w - rows.hi > 1e3 * rows.thr_hi))
     status = jnp.where((st.status == SOLVED) & off, INACCURATE, st.status)
@@ -387,19 +456,27 @@ def _cold_state(rows: _Rows, z0, nb):
     iteration per clipped coordinate.
     """
     dtype = z0.dtype
-    m = rows.C.shape[0]
+    m, n = rows.C.shape
+    K = _slots(m, n)
     z = z0
-    lam = jnp.zeros((m + nb,), dtype)
+    lam = jnp.zeros((K + nb,), dtype)
     act = jnp.zeros((m + nb,), jnp.int32)
+    slotted = K < m
+    sact = jnp.zeros((K + nb if slotted else 0,), jnp.int32)
     if nb:
         lo, hi = rows.lo[m:], rows.hi[m:]
         z = jnp.clip(z0, lo, jnp.maximum(lo, hi))
-        act = act.at[m:].set(jnp.where(z0 < lo, -1, jnp.where(z0 > hi, 1, 0)))
-        lam = lam.at[m:].set(z - z0)
+        side = jnp.where(z0 < lo, -1, jnp.where(z0 > hi, 1, 0)).astype(jnp.int32)
+        act = act.at[m:].set(side)
+        sact = sact.at[K:].set(side) if slotted else sact
+        lam = lam.at[K:].set(z - z0)
     return _State(
         z=z,
         lam=lam,
-        M=jnp.zeros((m, m), dtype),
+        M=jnp.zeros((K, K), dtype),
+        N=jnp.zeros((K if slotted else 0, n), dtype),
+        srow=jnp.full((K if slotted else 0,), -1, jnp.int32),
+        sact=sact,
         act=act,
         p=jnp.asarray(-1, jnp.int32),
         p_sgn=jnp.asarray(1.0, dtype),
@@ -414,28 +491,45 @@ def _warm_state(rows: _Rows, z0, nb, act0, dep_tol):
     dtype = z0.dtype
     C = rows.C
     m, n = C.shape
+    K = _slots(m, n)
     cold = _cold_state(rows, z0, nb)
     # A row cannot be active on a side whose bound is now infinite.
     act0 = act0.astype(jnp.int32)
     act0 = jnp.where(
         ((act0 < 0) & jnp.isfinite(rows.lo)) | ((act0 > 0) & jnp.isfinite(rows.hi)), act0, 0
     )
-    _, on_g, fix = _split(act0, m, nb, dtype)
-    C_free = C * (1.0 - fix)[None, :] if nb else C
-    mask = on_g[:, None] * on_g[None, :]
-    G = (C_free @ C_free.T) * mask + jnp.diag(1.0 - on_g)
+    # Slotted, the active general rows fill the first slots in row order; else slot = row.
+    on_g = act0[:m] != 0
+    rank = jnp.cumsum(on_g) - 1 if K < m else jnp.arange(m)
+    onehot = on_g[:, None] & (rank[:, None] == jnp.arange(K)[None, :])  # (m, K)
+    occ = jnp.any(onehot, axis=0)
+    srow = jnp.where(occ, jnp.argmax(onehot, axis=0), -1).astype(jnp.int32)
+    N_s = jnp.where(occ[:, None], C[jnp.clip(srow, 0, m - 1)], 0.0)
+    s_side = _slot_gather(act0[:m], srow, 0)
+    sact = jnp.concatenate([s_side, act0[m:]]) if nb else s_side
+    fix = (act0[m:] != 0).astype(dtype) if nb else None
+    N_free = N_s * (1.0 - fix)[None, :] if nb else N_s
+    occ_f = occ.astype(dtype)
+    mask = occ_f[:, None] * occ_f[None, :]
+    G = (N_free @ N_free.T) * mask + jnp.diag(1.0 - occ_f)
     L = jnp.linalg.cholesky(G)
-    L_inv = jax.scipy.linalg.solve_triangular(L, jnp.eye(m, dtype=dtype), lower=True)
+    L_inv = jax.scipy.linalg.solve_triangular(L, jnp.eye(K, dtype=dtype), lower=True)
     M = (L_inv.T @ L_inv) * mask
-    st = _refine(rows, z0, st=cold._replace(M=M, act=act0), nb=nb, steps=2)
+    if K < m:
+        warm = cold._replace(M=M, N=N_s, srow=srow, sact=sact, act=act0)
+    else:
+        warm = cold._replace(M=M, act=act0)
+    st = _refine(rows, z0, st=warm, nb=nb, steps=2)
     pivots = jnp.diagonal(L) ** 2
+    norm_s = _slot_gather(rows.norm[:m], srow, 1.0)
     n_active = jnp.sum(act0 != 0)
     ok = (
         jnp.all(jnp.isfinite(M))
         & jnp.all(jnp.isfinite(st.lam))
-        & jnp.all(pivots > dep_tol * rows.norm[:m] ** 2)
-        & jnp.all((-act0 * st.lam >= 0.0) | rows.fixed | (act0 == 0))
+        & jnp.all(pivots > dep_tol * norm_s**2)
+        & jnp.all((-sact * st.lam >= 0.0) | _entry_fixed(rows, srow, m, nb) | (sact == 0))
         & (n_active <= n)
+        & (jnp.sum(on_g) <= K)
     )
     return jax.tree.map(lambda w, c: jnp.where(ok, w, c), st, cold)
 
@@ -465,7 +559,9 @@ def _iterate_many(rows: _Rows, z0, nb, options: Options, st0: _State) -> _State:
     """
     _, dep_tol = options.tolerances(z0.dtype)
     batch = z0.shape[0]
-    lanes = min(options.lanes, batch)
+    leaves = jax.tree.leaves((rows, z0, st0))
+    per_lane = sum(int(np.prod(a.shape[1:])) * a.dtype.itemsize for a in leaves)
+    lanes = max(1, min(options.lanes, batch, max(8, _LANE_BYTES // per_lane)))
     step = jax.vmap(functools.partial(_step, nb=nb, dep_tol=dep_tol, max_iter=options.max_iter))
 
     def take(tree, idx):
@@ -477,22 +573,26 @@ def _iterate_many(rows: _Rows, z0, nb, options: Options, st0: _State) -> _State:
 
         return jax.tree.map(sel, new, old)
 
-    m, n = rows.C.shape[1:]
-    r_total = st0.act.shape[1]
     dtype = z0.dtype
+    # The fields that vary per instance (slot fields are empty unless slotted).
+    fields = [f for f in ("z", "lam", "M", "N", "srow", "sact", "act") if getattr(st0, f).size]
+    widths = [getattr(st0, f)[0].size for f in fields]
 
     # Finished lanes are written out as one packed float row per lane: one scatter of
     # (lanes, width) costs about half of one scatter per state field.
     def pack(st):
-        ints = jnp.stack([st.it, st.status], axis=1)
-        parts = [st.z, st.lam, st.M.reshape(-1, m * m), st.act, ints]
+        parts = [getattr(st, f).reshape(-1, w) for f, w in zip(fields, widths, strict=True)]
+        parts.append(jnp.stack([st.it, st.status], axis=1))
         return jnp.concatenate([a.astype(dtype) for a in parts], axis=1)
 
     def unpack(flat):
-        cuts = np.cumsum([n, r_total, m * m, r_total])
-        z, lam, M, act, ints = jnp.split(flat, cuts, axis=1)
-        ints = ints.astype(jnp.int32)
-        return z, lam, M.reshape(-1, m, m), act.astype(jnp.int32), ints[:, 0], ints[:, 1]
+        parts = jnp.split(flat, np.cumsum(widths), axis=1)
+        out = {}
+        for f, a in zip(fields, parts, strict=False):
+            ref = getattr(st0, f)
+            out[f] = a.reshape(ref.shape).astype(ref.dtype)
+        ints = parts[-1].astype(jnp.int32)
+        return out, ints[:, 0], ints[:, 1]
 
     class Carry(NamedTuple):
         rows: _Rows  # lanes' problem data, (lanes, ...)
@@ -527,10 +627,10 @@ def _iterate_many(rows: _Rows, z0, nb, options: Options, st0: _State) -> _State:
         )
 
     idx = jnp.arange(lanes, dtype=jnp.int32)
-    out = jnp.zeros((batch, n + 2 * r_total + m * m + 2), dtype)
+    out = jnp.zeros((batch, sum(widths) + 2), dtype)
     c0 = Carry(take(rows, idx), take(z0, idx), take(st0, idx), idx, jnp.int32(lanes), out)
-    z, lam, M, act, it, status = unpack(lax.while_loop(cond, body, c0).out)
-    st = st0._replace(z=z, lam=lam, M=M, act=act, it=it, status=status)
+    parts, it, status = unpack(lax.while_loop(cond, body, c0).out)
+    st = st0._replace(**parts, it=it, status=status)
     st = st._replace(status=jnp.where(st.status == _RUNNING, MAX_ITER, st.status))
     refine = functools.partial(_refine, nb=nb, steps=options.refinement(z0.dtype))
     return jax.vmap(refine)(rows, z0, st=st)
@@ -639,7 +739,12 @@ def _forward(P, q, A, l, u, lb, ub, row_state0, options: Options) -> Solution:
         x = st.z / sp
     else:
         x = jax.scipy.linalg.solve_triangular(L.T, st.z, lower=False)
+    # Slots back to rows: row r gathers the multiplier of the slot that holds it.
+    K = st.M.shape[0]
     y_rows = -st.lam
+    if st.N.shape[0]:
+        holds = st.srow[:, None] == jnp.arange(rows.C.shape[0])[None, :]  # (K, m or m + n)
+        y_rows = -jnp.concatenate([linalg.mm(st.lam[:K], holds.astype(dtype)), st.lam[K:]])
     if P.ndim == 1 and has_box:
         y_rows = jnp.concatenate([y_rows[:m], y_rows[m:] * sp])
     y, y_box = y_rows[:m], (y_rows[m:] if has_box else jnp.zeros((n,), dtype))
