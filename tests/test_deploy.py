@@ -41,10 +41,11 @@ RELAXED = watchdog_lib.WatchdogConfig(
     torque_limit=1e4, grip_force_from=1e4, command_ack_max_age=1.0, comm_timeout=1.0,
     deadline_misses=10**6, controller_faults=10**6,
 )  # fmt: skip
-# The rules under test keep their defaults but for the sensor ages, set to 10 periods
-# (50 ms) rather than 3: a shared CI core's scheduling hiccups must not look like a fault.
+# The rules under test keep their defaults but for the sensor ages, set to 30 periods
+# (150 ms) rather than 3: a shared CI core's scheduling stalls (measured here up to tens
+# of ms under load) must not look like a fault.
 DEFAULTS = watchdog_lib.WatchdogConfig(
-    wrench_max_age=0.05, joints_max_age=0.05, base_max_age=0.05
+    wrench_max_age=0.15, joints_max_age=0.15, base_max_age=0.15
 ).resolved(PERIOD)
 # grip-loss is left out: on the simulated robot the plank's inertia in the sensed wrench
 # hides a release (jaxwbc/deploy/watchdog.py); its rule is tested on synthetic readings.
@@ -160,9 +161,9 @@ class _Slow:
 
 @pytest.mark.parametrize(("nan", "rule"), [(False, "deadline"), (True, "controller-fault")])
 def test_deadline_and_controller_fault_rules(live, tmp_path, nan, rule):
-    # deadline: each slow cycle (3 periods) counts 3 misses, so 10 trip in 4 slow cycles;
-    # a spurious trip before them would take a 50 ms stall of the process
-    armed = {"controller_faults": 3} if nan else {"deadline_misses": 10}
+    # deadline: each slow cycle (3 periods) counts 3 misses, so 20 trip in 7 slow cycles;
+    # a spurious trip before them would take a 100 ms stall of the process
+    armed = {"controller_faults": 3} if nan else {"deadline_misses": 20}
     config = dataclasses.replace(RELAXED, **armed)
     backend = _Slow(live, after=0.5, until=0.7, nan=nan)
     _, summary, topics = _run(backend, tmp_path, SimRobot("shuttle"), config, 1.4, (1.0,))
@@ -172,7 +173,7 @@ def test_deadline_and_controller_fault_rules(live, tmp_path, nan, rule):
     ran = [m["step"] * PERIOD for _, m in topics["/jaxwbc/info"] if m["ran"]]
     assert max(ran) > 1.1, summary.trips
     # a NaN command trips at once
-    assert 0.5 <= first_time <= 0.5 + (0.0 if nan else 14 * PERIOD) + SCHEDULING
+    assert 0.5 <= first_time <= 0.5 + (0.0 if nan else 24 * PERIOD) + SCHEDULING
     assert np.isfinite(_commands(topics)[1]).all()
     assert summary.non_finite_sent == 0
 

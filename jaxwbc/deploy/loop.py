@@ -140,8 +140,6 @@ class RealTimeLoop:
             sys.setswitchinterval(1e-4)  # a background thread hands the GIL back within 0.1 ms
             self.robot.start()
             compiled = self._warm_up()  # s, reported in the start event
-            gc.collect()
-            gc.freeze()  # what exists now is never scanned again: shorter collector pauses
             self._loop(duration, compiled)
         finally:
             self._shutdown()
@@ -199,6 +197,11 @@ class RealTimeLoop:
         command, _ = self.backend.step(backend_lib.observation(reading, 0.0), self.period, True)
         self.guard(command, reading)  # its Cartesian speeds compile too
         compiled = time.perf_counter() - start
+        # a full collection after the compile takes long enough (and holds the GIL) to
+        # starve a simulated robot: before the freshness wait, not after it; what exists
+        # now is then never scanned again (shorter collector pauses during the run)
+        gc.collect()
+        gc.freeze()
         c = self.watchdog.config
         bounds = {"wrench": c.wrench_max_age, "joints": c.joints_max_age, "base": c.base_max_age}
         waited = time.perf_counter()
