@@ -1,7 +1,9 @@
 """Timing of `jaxwbc run`'s real-time loop on this machine: the exported artifact against
 the simulated robot (native MuJoCo in its own thread), as `jaxwbc run --robot sim` runs.
 
-For each rate (500 Hz and 1 kHz by default) it runs `--steps` cycles and reports the
+Two robots: `sim` (the simulated robot, in the loop's process) and `still` (one fixed
+reading, answered at once: the loop and the controller alone). For each rate (500 Hz and
+1 kHz by default) it runs `--steps` cycles and reports the
 period jitter (the wake-up's lateness after each cycle's due time: median, p99, max),
 the step + I/O time of a cycle (read, watchdog, controller, speed guard, send: median,
 p99), the deadline misses per 10,000 periods (a cycle whose step + I/O ended past its
@@ -16,6 +18,7 @@ Run: python benchmarks/loop_timing.py [--steps 10000] [--rates 500 1000] [--pin 
 from __future__ import annotations
 
 import argparse
+import dataclasses
 import tempfile
 import time
 from pathlib import Path
@@ -34,13 +37,45 @@ from jaxwbc.deploy.sim_robot import SimRobot  # noqa: E402
 from jaxwbc.deploy.watchdog import WatchdogConfig  # noqa: E402
 
 
-def measure(artifact: Path, rate: float, steps: int, pin: int | None, folder: Path) -> dict:
+class StillRobot:
+    """A robot that answers at once with one fixed reading, freshly stamped: the loop and
+    the controller alone, without a simulation sharing the process (GIL, XLA's pool)."""
+
+    def __init__(self, reading):
+        self.reading, self.command_stamp = reading, float("nan")
+        self.late_steps = self.physics_steps = 0
+
+    def start(self):
+        pass
+
+    def read(self):
+        now = time.perf_counter()
+        return dataclasses.replace(self.reading, stamps=dict.fromkeys(self.reading.stamps, now),
+                                   command_stamp=self.command_stamp)  # fmt: skip
+
+    def send(self, command, stamp):
+        self.command_stamp = stamp
+
+    def stop(self):
+        pass
+
+    def close(self):
+        pass
+
+
+def measure(artifact: Path, rate: float, steps: int, pin: int | None, folder: Path,
+            robot_kind: str) -> dict:  # fmt: skip
     robot = SimRobot("shuttle")
+    if robot_kind == "still":
+        robot.start()
+        first = robot.read()
+        robot.close()
+        robot = StillRobot(first)
     config = WatchdogConfig(
         wrench_max_age=10.0, joints_max_age=10.0, base_max_age=10.0, command_ack_max_age=10.0,
         comm_timeout=10.0, deadline_misses=10**9, controller_faults=10**9,
     )  # fmt: skip
-    log = mcap_log.McapLog(folder / f"loop_{rate:g}.mcap", {"benchmark": True})
+    log = mcap_log.McapLog(folder / f"loop_{robot_kind}_{rate:g}.mcap", {"benchmark": True})
     loop = RealTimeLoop(robot, ArtifactBackend(artifact), rate=rate, watchdog=config, log=log,
                         pin=pin)  # fmt: skip
     summary = loop.run(steps / rate)
@@ -68,14 +103,14 @@ def main() -> None:
         artifact = export.export_to_file(folder / "c.jaxwbc", jaxwbc.Params.default())
         print(f"loop timing, {args.steps} cycles per rate, artifact + simulated robot"
               f"{'' if args.pin is None else f', loop pinned to core {args.pin}'}")  # fmt: skip
-        print("| rate | jitter median / p99 / max (us) | step + I/O median / p99 (us) "
+        print("| robot | rate | jitter median / p99 / max (us) | step + I/O median / p99 (us) "
               "| misses per 10k | sim physics stalls | controller steps |")  # fmt: skip
-        print("|---:|---:|---:|---:|---:|---:|")
-        for rate in args.rates:
-            r = measure(artifact, rate, args.steps, args.pin, folder)
+        print("|---|---:|---:|---:|---:|---:|---:|")
+        for robot_kind, rate in ((kind, rate) for kind in ("sim", "still") for rate in args.rates):
+            r = measure(artifact, rate, args.steps, args.pin, folder, robot_kind)
             j, w = r["jitter_us"], r["work_us"]
-            print(f"| {rate:g} Hz | {j[0]:.0f} / {j[1]:.0f} / {j[2]:.0f} | {w[0]:.0f} / "
-                  f"{w[1]:.0f} | {r['misses_per_10k']:.1f} | {r['sim_late']} of "
+            print(f"| {robot_kind} | {rate:g} Hz | {j[0]:.0f} / {j[1]:.0f} / {j[2]:.0f} | "
+                  f"{w[0]:.0f} / {w[1]:.0f} | {r['misses_per_10k']:.1f} | {r['sim_late']} of "
                   f"{r['sim_steps']} | {r['controller_steps']} of {r['cycles']} |",
                   flush=True)  # fmt: skip
             time.sleep(0.5)

@@ -140,7 +140,9 @@ def open_stream(path: str | Path, what: str = "file", exclusive: bool = False):
         raise FileError(path, f"cannot write the {what}: {error.strerror}") from None
 
 
-def sync(stream) -> None:
-    """Hand a growing file's buffered bytes to the OS and make them durable (fsync)."""
-    stream.flush()
+def sync(stream, flush: bool = True) -> None:
+    """Hand a growing file's buffered bytes to the OS (unless `flush=False`: another
+    thread writes it) and make what the OS has durable (fsync)."""
+    if flush:
+        stream.flush()
     os.fsync(stream.fileno())

@@ -20,7 +20,8 @@ as JSON `null` and read back as NaN.
 Crash safety: messages go into chunks, and the chunk is closed and the file flushed to
 the operating system at least every `flush_period` (0.5 s) of log time, so a killed
 process (`kill -9`) leaves every chunk but the open one: at most `flush_period` lost
-(a power cut may lose what the OS had not written; `fsync_period` bounds that too).
+(a power cut may lose what the OS had not written; an fsync every `fsync_period`, 5 s,
+in a thread of its own, bounds that too).
 Such a file has no summary section; `read` (the `mcap` package's stream reader) reads it
 to its last whole chunk. Chunks are uncompressed: no codec to install.
 """
@@ -29,10 +30,8 @@ from __future__ import annotations
 
 import json
 import math
-import queue
 import struct
 import threading
-import time
 from pathlib import Path
 
 import numpy as np
@@ -78,12 +77,12 @@ def encode(message: dict) -> bytes:
 class McapLog:
     """An MCAP writer for one run (see the module docstring). Use as a context manager.
 
-    `write` only queues the message: a writer thread encodes it, writes it, closes the
-    chunks and fsyncs, so none of that (~0.15 ms a cycle, ~1 ms a chunk, an fsync's
-    milliseconds or, on a busy disk, far more) runs in the control loop's thread. A
-    killed process loses the queue with the open chunk: still at most `flush_period`.
-    With `exclusive` (the default) the path must not exist: a run's log is never
-    overwritten.
+    Messages are encoded and written in the caller's thread (the loop writes them after
+    its send, outside step + I/O: ~0.15 ms a cycle, a chunk's close ~1 ms every 0.5 s);
+    only the fsync, which may take far longer on a busy disk and releases the GIL, runs
+    in a thread of its own. (Encoding in a writer thread was measured to cost the loop
+    ten times more: every GIL hand-back of the loop's XLA calls waited for it.) With
+    `exclusive` (the default) the path must not exist: a run's log is never overwritten.
     """
 
     def __init__(self, path: str | Path, metadata: dict, *, flush_period: float = 0.5,
@@ -111,29 +110,16 @@ class McapLog:
         )
         self._sequence = 0
         self.flush_period = flush_period
-        self.fsync_period = fsync_period
         self._last_flush = None
-        self._last_fsync = time.monotonic()
         self._writer.flush()
-        self._queue: queue.SimpleQueue = queue.SimpleQueue()
-        self._error: BaseException | None = None
-        self._thread = threading.Thread(target=self._drain, name="jaxwbc-log", daemon=True)
-        self._thread.start()
+        self._fsync_due = threading.Event()
+        self._closing = False
+        self._syncer = threading.Thread(
+            target=self._sync_every, args=(fsync_period,), name="jaxwbc-log-fsync", daemon=True
+        )
+        self._syncer.start()
 
     def write(self, topic: str, log_time_ns: int, message: dict) -> None:
-        """Queue one message (the arrays in it must not change afterwards)."""
-        if self._error is not None:
-            raise FileError(self.path, f"the log's writer failed: {self._error}")
-        self._queue.put((topic, log_time_ns, message))
-
-    def _drain(self) -> None:
-        try:
-            while (item := self._queue.get()) is not None:
-                self._write(*item)
-        except BaseException as error:  # surfaced by the next write and by close
-            self._error = error
-
-    def _write(self, topic: str, log_time_ns: int, message: dict) -> None:
         self._sequence += 1
         self._writer.add_message(
             channel_id=self._channels[topic], log_time=log_time_ns, data=encode(message),
@@ -142,28 +128,28 @@ class McapLog:
         if self._last_flush is None:
             self._last_flush = log_time_ns
         if log_time_ns - self._last_flush >= self.flush_period * 1e9:
-            self._flush()
+            self._writer.flush()  # the chunk closed and handed to the OS
             self._last_flush = log_time_ns
 
-    def _flush(self) -> None:
-        """Close the open chunk and hand everything to the OS (fsync now and then)."""
-        self._writer.flush()
-        if time.monotonic() - self._last_fsync >= self.fsync_period:
-            files.sync(self._file)
-            self._last_fsync = time.monotonic()
+    def _sync_every(self, period: float) -> None:
+        while not self._closing:
+            self._fsync_due.wait(period)
+            if not self._closing:
+                try:
+                    files.sync(self._file, flush=False)
+                except OSError:
+                    pass  # the next one, or close(), tries again
 
     def close(self) -> None:
-        """Write what is queued, finish the file (summary, footer), fsync, close."""
-        self._queue.put(None)
-        self._thread.join()
+        """Finish the file (summary, footer), fsync, close."""
+        self._closing = True
+        self._fsync_due.set()
+        self._syncer.join()
         try:
-            if self._error is None:
-                self._writer.finish()
+            self._writer.finish()
             files.sync(self._file)
         finally:
             self._file.close()
-        if self._error is not None:
-            raise FileError(self.path, f"the log's writer failed: {self._error}")
 
     def __enter__(self) -> McapLog:
         return self

@@ -24,6 +24,7 @@ half of the UR10e's base and shoulder limits (2.09 rad/s) and a third of the wri
 from __future__ import annotations
 
 import dataclasses
+import functools
 
 import jax
 import jax.numpy as jnp
@@ -87,7 +88,6 @@ def get(name: str) -> SpeedProfile:
     return PROFILES[name]
 
 
-@jax.jit
 def point_speeds(robot, base_pose, q_arm, qdot) -> jax.Array:
     """(2,) m/s: the tool point's and the plank's far end's speeds under `qdot`."""
     from jaxwbc.control import kinematics
@@ -106,6 +106,8 @@ class Guard:
         self.profile, self.robot = profile, robot
         self.drive_limits = profile.limits(params, robot)
         self._cartesian = profile.tool_speed is not None or profile.end_speed is not None
+        # the geometry compiled in: a call passes three small arrays, not the Robot pytree
+        self._point_speeds = jax.jit(functools.partial(point_speeds, robot))
 
     def ratio(self, command: Command, reading) -> float:
         """How far over its limits the command is (<= 1: within them)."""
@@ -116,7 +118,7 @@ class Guard:
             yaw = r * (u[1] - u[0]) / L
             ratio = max(ratio, abs(yaw) / self.profile.yaw_rate)
         if self._cartesian and reading is not None:
-            tool, end = np.asarray(point_speeds(self.robot, reading.base_pose, reading.q_arm, u))
+            tool, end = np.asarray(self._point_speeds(reading.base_pose, reading.q_arm, u))
             for speed, limit in ((tool, self.profile.tool_speed), (end, self.profile.end_speed)):
                 if limit is not None:
                     ratio = max(ratio, float(speed) / limit)
