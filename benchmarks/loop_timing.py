@@ -62,6 +62,9 @@ class StillRobot:
     def close(self):
         pass
 
+    def events(self):
+        return []
+
 
 def measure(artifact: Path, rate: float, steps: int, pin: int | None, folder: Path,
             robot_kind: str) -> dict:  # fmt: skip

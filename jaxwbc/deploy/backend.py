@@ -49,7 +49,6 @@ class ArtifactBackend:
         # committed to the device from the start: an uncommitted state on the first call and
         # the committed output after it would be two jit cache entries (a second compile)
         self._state = jax.device_put(self.loaded.zero_state(), jax.devices()[0])
-        self._slices()
 
     def set_params(self, params: ctl.Params) -> None:
         """New parameters for a tunable artifact (its own inputs, no recompile)."""
@@ -62,39 +61,14 @@ class ArtifactBackend:
                 "params": params_file.to_json(self.params)}  # fmt: skip
 
     def step(self, obs: ctl.Observation, dt: float, reset: bool):
-        vector = np.empty(self._input_size, self.loaded.dtype)
-        vector[self._reset], vector[self._dt] = reset, dt
-        for name, where in self._obs_slices:
-            vector[where] = np.ravel(getattr(obs, name))
+        vector = self.loaded.pack_input(obs, dt, reset)
         self._state, output = self.loaded(vector, self._state, self._params)
-        output = np.asarray(output, np.float64)
-        command = Command(output[self._wheels].copy(), output[self._joints].copy())
-        info = {}
-        for name, where, shape, exact in self._info_slices:
-            value = output[where].reshape(shape)
-            info[name] = value.round().astype(exact) if exact else value
-        return command, info
-
-    def _slices(self) -> None:
-        """Where each named array lies in the packed vectors, once (the header's layout):
-        a step then moves slices, not the loader's general per-field packing."""
-
-        def where(field):
-            return slice(field["offset"], field["offset"] + int(np.prod(field["shape"])))
-
-        inputs = {f["name"]: f for f in self.loaded.layouts["input"]["fields"]}
-        self._input_size = self.loaded.layouts["input"]["size"]
-        self._reset, self._dt = where(inputs["reset"]), where(inputs["dt"])
-        self._obs_slices = [(name.removeprefix("obs."), where(f)) for name, f in inputs.items()
-                            if name.startswith("obs.")]  # fmt: skip
-        outputs = {f["name"]: f for f in self.loaded.layouts["output"]["fields"]}
-        self._wheels = where(outputs.pop("command.wheel_speeds"))
-        self._joints = where(outputs.pop("command.joint_speeds"))
-        self._info_slices = [
-            (name.removeprefix("info."), where(f), tuple(f["shape"]),
-             None if f["kind"] == "float" else np.dtype(f["dtype"]))
-            for name, f in outputs.items()
-        ]  # fmt: skip
+        named = self.loaded.unpack_output(output)
+        command = Command(
+            np.asarray(named.pop("command.wheel_speeds"), np.float64),
+            np.asarray(named.pop("command.joint_speeds"), np.float64),
+        )
+        return command, {k.removeprefix("info."): v for k, v in named.items()}
 
 
 class LiveBackend:

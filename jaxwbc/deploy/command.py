@@ -69,25 +69,13 @@ def add_parsers(add_command) -> None:
 
 def _check_arguments(args) -> tuple:
     """Every plain argument checked before anything heavy; returns the parsed faults."""
-    import math
-    import os
-
     from jaxwbc.deploy import faults
+    from jaxwbc.deploy.loop import check_timing
+    from jaxwbc.deploy.sim_robot import check_delays
     from jaxwbc.errors import ConfigError
 
-    for name, value, positive in (
-        ("--rate", args.rate, True), ("--duration", args.duration, True),
-        ("--latency", args.latency, False), ("--jitter", args.jitter, False),
-    ):  # fmt: skip
-        if value is not None and not (
-            math.isfinite(value) and (value > 0 if positive else value >= 0)
-        ):
-            raise ConfigError(
-                name, value, f"must be a finite number {'> 0' if positive else '>= 0'}"
-            )
-    if args.pin is not None and args.pin not in os.sched_getaffinity(0):
-        cores = sorted(os.sched_getaffinity(0))
-        raise ConfigError("--pin", args.pin, f"must be one of this process's cores {cores}")
+    check_timing(rate=args.rate, duration=args.duration, pin=args.pin)
+    check_delays(latency=args.latency, jitter=args.jitter, prefix="--")
     injected = tuple(faults.parse(text) for text in args.inject)
     if args.robot != "sim":
         if injected:

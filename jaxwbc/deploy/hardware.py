@@ -78,6 +78,9 @@ class HardwareRobot:
     def close(self) -> None:
         self._each("close", (self.base.stop, self.arm.close))
 
+    def events(self) -> list[tuple[float, str]]:
+        return []  # the drives' own faults reach the loop as failed reads and sends
+
     @staticmethod
     def _each(what: str, actions) -> None:
         """Attempt every action, whatever the others do; one CommunicationError for all."""

@@ -100,3 +100,7 @@ class RobotInterface(Protocol):
 
     def close(self) -> None:
         """Release the connection (the drives are stopped first)."""
+
+    def events(self) -> list[tuple[float, str]]:
+        """(perf_counter s, text) of what the robot reports since the last call (the
+        simulated robot: the faults it injected), for the log; [] if nothing."""

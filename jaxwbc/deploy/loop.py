@@ -41,6 +41,19 @@ from jaxwbc.deploy import watchdog as watchdog_lib
 from jaxwbc.deploy.interface import Command, CommunicationError, RobotInterface
 from jaxwbc.errors import ConfigError
 
+
+def check_timing(*, rate: float | None = None, duration: float | None = None,
+                 pin: int | None = None) -> None:  # fmt: skip
+    """The loop's timing arguments, or a one-line error naming the option (`jaxwbc run`
+    checks them before anything heavy; a `RealTimeLoop` made in Python, when made)."""
+    for name, value in (("--rate", rate), ("--duration", duration)):
+        if value is not None and not (math.isfinite(value) and value > 0):
+            raise ConfigError(name, value, "must be a finite number > 0")
+    if pin is not None and pin not in os.sched_getaffinity(0):
+        cores = sorted(os.sched_getaffinity(0))
+        raise ConfigError("--pin", pin, f"must be one of this process's cores {cores}")
+
+
 HISTORY = 100_000  # cycles whose timings a summary keeps (200 s at 500 Hz)
 
 
@@ -80,13 +93,8 @@ class RealTimeLoop:
         profile: profile_lib.SpeedProfile | None = None,
         log=None,
         pin: int | None = None,
-        metadata: dict | None = None,
     ):
-        if not (math.isfinite(rate) and rate > 0):
-            raise ConfigError("--rate", rate, "must be a finite number of Hz > 0")
-        if pin is not None and pin not in os.sched_getaffinity(0):
-            raise ConfigError("--pin", pin, f"must be one of this process's cores "
-                              f"{sorted(os.sched_getaffinity(0))}")  # fmt: skip
+        check_timing(rate=rate, pin=pin)
         self.robot, self.backend, self.log = robot, backend, log
         self.period = 1.0 / rate
         self.watchdog = watchdog_lib.Watchdog(
@@ -94,20 +102,14 @@ class RealTimeLoop:
         )
         self.safe_stop = watchdog_lib.SafeStop(self.watchdog.config)
         self.profile = profile or profile_lib.PROFILES["collaborative"]
-        params = getattr(backend, "params", None)
-        robot_geometry = getattr(backend, "robot", None)
+        robot_geometry = getattr(backend, "robot", None)  # an artifact's is the shipped one
         if robot_geometry is None:
             from jaxwbc.control.robot import Robot
 
             robot_geometry = Robot.mir100_ur10e()
-        if params is None:
-            from jaxwbc.control.controller import Params
-
-            params = Params.default()
-        self.guard = profile_lib.Guard(self.profile, params, robot_geometry)
+        self.guard = profile_lib.Guard(self.profile, backend.params, robot_geometry)
         self._last_reading = None
         self.pin = pin
-        self.metadata = metadata or {}
         self._reset_requested = threading.Event()
         self._stop_requested = threading.Event()
         self.summary = RunSummary()
@@ -131,8 +133,7 @@ class RealTimeLoop:
         """Run until `duration` s have passed or `request_stop` (Ctrl-C, SIGTERM in `jaxwbc
         run`); then ramp to zero as after a trip, and stop the robot. Whatever fails, the
         robot is stopped and closed and the log finished."""
-        if duration is not None and not (math.isfinite(duration) and duration > 0):
-            raise ConfigError("--duration", duration, "must be a finite number of seconds > 0")
+        check_timing(duration=duration)
         switch = sys.getswitchinterval()
         try:
             if self.pin is not None:
@@ -236,7 +237,7 @@ class RealTimeLoop:
         if reading is not None:
             self._last_reading = reading
         t_read = time.perf_counter()
-        for stamp, text in getattr(self.robot, "events", lambda: [])():
+        for stamp, text in self.robot.events():
             self._event(stamp, "fault", "", text)
         trips = self.watchdog.check(t_read, reading)
         if self._reset_requested.is_set():

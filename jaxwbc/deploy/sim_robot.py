@@ -79,6 +79,13 @@ def _physics_inputs(robot, operator, start, carry, inputs, *, operator_model: st
     return jnp.concatenate([force, ctrl, wrench, xfrc]), (operator_state, reference)
 
 
+def check_delays(*, latency: float, jitter: float, prefix: str = "") -> None:
+    """The sensor delays, or a one-line error naming the field (`prefix`: "--" for the CLI)."""
+    for name, value in (("latency", latency), ("jitter", jitter)):
+        if not (np.isfinite(value) and value >= 0):
+            raise ConfigError(prefix + name, value, "must be a finite number of seconds >= 0")
+
+
 class SimRobot:
     """The simulated mobile manipulator with its operator (see the module docstring).
 
@@ -107,9 +114,7 @@ class SimRobot:
         from jaxwbc.sim import operator as operator_lib
         from jaxwbc.sim import scenario as scenario_lib
 
-        for name, value in (("latency", latency), ("jitter", jitter)):
-            if not (np.isfinite(value) and value >= 0):
-                raise ConfigError(name, value, "must be a finite number of seconds >= 0")
+        check_delays(latency=latency, jitter=jitter)
         if not command_timeout > 0:
             raise ConfigError("command_timeout", command_timeout, "must be > 0 (seconds)")
         self._mujoco = mujoco

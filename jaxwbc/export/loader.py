@@ -16,7 +16,7 @@ from jaxwbc import files
 from jaxwbc.control import controller as ctl
 from jaxwbc.errors import ArtifactError, ConfigError
 from jaxwbc.export.artifact import read_header
-from jaxwbc.export.packing import flatten, pack, unpack
+from jaxwbc.export.packing import flatten, pack, slots, unpack
 
 
 class LoadedController:
@@ -28,6 +28,8 @@ class LoadedController:
         self.layouts = header["vectors"]
         self._exported = exported
         self._call = jax.jit(exported.call)
+        # where each field lies, once: a 500 Hz loop packs and unpacks every step
+        self._slots = {name: slots(layout) for name, layout in self.layouts.items()}
 
     def zero_state(self) -> np.ndarray:
         """A state vector of the right size (use with reset = True on the first call)."""
@@ -37,9 +39,8 @@ class LoadedController:
         """The input vector for one call, from an `Observation`."""
         named = {"reset": reset, "dt": dt} | {f"obs.{k}": v for k, v in obs._asdict().items()}
         vector = np.zeros(self.layouts["input"]["size"], self.dtype)
-        for field in self.layouts["input"]["fields"]:
-            size = int(np.prod(field["shape"]))
-            vector[field["offset"] : field["offset"] + size] = np.ravel(named[field["name"]])
+        for name, where, *_ in self._slots["input"]:
+            vector[where] = np.ravel(named[name])
         return vector
 
     def params_vector(self, params: ctl.Params | None = None) -> np.ndarray:
@@ -58,11 +59,11 @@ class LoadedController:
 
     def unpack_output(self, output) -> dict[str, np.ndarray]:
         """{"command.wheel_speeds": ..., "info.fault": ...} from an output vector."""
-        return unpack(np.asarray(output), self.layouts["output"])
+        return unpack(np.asarray(output), self._slots["output"])
 
     def unpack_state(self, state) -> dict[str, np.ndarray]:
         """{"state.tank_energy": ...} from a state vector (for logging)."""
-        return unpack(np.asarray(state), self.layouts["state"])
+        return unpack(np.asarray(state), self._slots["state"])
 
     def __call__(self, input_vector, state_vector, params_vector=None):
         args = (input_vector, state_vector)

@@ -68,13 +68,25 @@ def pack(named: Mapping[str, jax.Array], dtype) -> jax.Array:
     )
 
 
-def unpack(vector, vector_layout: Mapping) -> dict:
-    """Inverse of `pack`: the named arrays, back in their own shapes and dtypes."""
+def slots(vector_layout: Mapping) -> list[tuple[str, slice, tuple, str, str]]:
+    """(name, slice, shape, kind, dtype) of every field of a packed vector, in order: a
+    caller that packs or unpacks every step computes them once."""
+    return [
+        (f["name"], slice(f["offset"], f["offset"] + int(np.prod(f["shape"]))),
+         tuple(f["shape"]), f["kind"], f["dtype"])
+        for f in vector_layout["fields"]
+    ]  # fmt: skip
+
+
+def unpack(vector, vector_layout: Mapping | list) -> dict:
+    """Inverse of `pack`: the named arrays, back in their own shapes and dtypes.
+
+    `vector_layout` is a header's layout or its precomputed `slots`."""
+    fields = vector_layout if isinstance(vector_layout, list) else slots(vector_layout)
     named = {}
-    for field in vector_layout["fields"]:
-        size = int(np.prod(field["shape"]))
-        chunk = vector[field["offset"] : field["offset"] + size].reshape(field["shape"])
-        if field["kind"] != "float":  # integers and booleans travel as exact floats
+    for name, where, shape, kind, dtype in fields:
+        chunk = vector[where].reshape(shape)
+        if kind != "float":  # integers and booleans travel as exact floats
             chunk = chunk.round()
-        named[field["name"]] = chunk.astype(field["dtype"])
+        named[name] = chunk.astype(dtype)
     return named
