@@ -309,11 +309,12 @@ def flops_per_qp(n, m, nb, iterations, dense, refine_steps=2):
     Setup: the scaling by sqrt(P) (diagonal) or a Cholesky factor (n^3/3, A L^-T, z0,
     and the back-substitution of x); each iteration: the row check C z, the projected
     direction through the (K, K) inverse of the working-set Gram matrix (K = min(m, n)
-    slots) and its rank-one update; the refinement steps and the final row check.
+    slots), its refinement against the Gram matrix and the rank-one update of the
+    inverse; the refinement steps and the final row check.
     """
     k = min(m, n)
     setup = n**3 / 3 + m * n**2 + 2 * n**2 if dense else 2 * m * n
-    step = 2 * m * n + 4 * k * n + 5 * k**2 + (2 * k**2 if nb else 0) + 6 * n + 3 * (k + nb) + 5 * m
+    step = 2 * m * n + 8 * k * n + 7 * k**2 + (2 * k**2 if nb else 0) + 6 * n + 3 * (k + nb) + 5 * m
     refine = refine_steps * (4 * k * n + 2 * k**2) + 2 * m * n
     return setup + iterations * step + refine
 

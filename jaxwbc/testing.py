@@ -35,6 +35,7 @@ __all__ = [
     "PlantedQPs",
     "controller_qps",
     "dense_qps",
+    "float64_floor",
     "kkt_reference",
     "planted_qps",
     "small_sweep_spec",
@@ -247,6 +248,7 @@ class DenseQPs(NamedTuple):
     y: np.ndarray  # (b, m) reference multipliers (OSQP sign: P x + q + A'y = 0)
     cond: np.ndarray  # (b,) condition number of P
     verified: np.ndarray  # (b,) bool: the reference passed the KKT check
+    floor: np.ndarray  # (b,) relative error of x from one float64 solve of the KKT system
 
 
 def dense_qps(seed: int, batch: int, n: int, m: int, cond_max: float = 1e10) -> DenseQPs:
@@ -292,7 +294,27 @@ def dense_qps(seed: int, batch: int, n: int, m: int, cond_max: float = 1e10) -> 
     arr = {k: np.stack(v) for k, v in out.items()}
     refs = [kkt_reference(*(arr[k][i] for k in out), active[i]) for i in range(batch)]
     x_ref, y_ref, ok = (np.stack(v) for v in zip(*refs, strict=True))
-    return DenseQPs(**arr, x=x_ref, y=y_ref, cond=cond_of, verified=ok)
+    floor = np.array(
+        [float64_floor(*(arr[k][i] for k in out), active[i], x_ref[i]) for i in range(batch)]
+    )
+    return DenseQPs(**arr, x=x_ref, y=y_ref, cond=cond_of, verified=ok, floor=floor)
+
+
+def float64_floor(P, q, A, l, u, active, x_ref) -> float:
+    """What float64 reaches on one QP: the error of one float64 LU solve of its KKT system.
+
+    The system of the right active set, solved once (backward stable, no refinement),
+    is off from the extended-precision reference by about cond * 1e-16: at cond(P) =
+    1e10 that is above 1e-8 for some instances, for any float64 solver (DAQP included).
+    Returns |x - x_ref|_inf / (1 + |x_ref|_inf).
+    """
+    on = active != 0
+    A_s = A[on]
+    k = A_s.shape[0]
+    K = np.block([[P, A_s.T], [A_s, np.zeros((k, k))]])
+    rhs = np.concatenate([-q, np.where(active < 0, l, u)[on]])
+    x = np.linalg.solve(K, rhs)[: q.shape[0]]
+    return float(np.abs(x - x_ref).max() / (1.0 + np.abs(x_ref).max()))
 
 
 def kkt_reference(P, q, A, l, u, active, tol: float = 1e-12):

@@ -3,11 +3,11 @@
 Float64 tolerances are the issue's (1e-8 on planted solutions and KKT residuals, 1e-7
 against the reference on controller QPs). Float32 tolerances are what the solver
 reaches (see benchmarks/README_qp.md): 1e-4 relative on planted QPs without nearly
-parallel rows; on controller QPs 1e-7 median and 98% within 1e-4, but slack-dominated
-instances can be flagged INACCURATE or be off by up to ~0.2. Dense IK-sized QPs
+parallel rows; on controller QPs all solved, 1e-5 median, 99% within 1e-4 and the
+slack-dominated worst within 1e-3. Dense IK-sized QPs
 (`testing.dense_qps`, m > n: the slotted working set): 1e-8 relative against the
-verified reference up to cond(P) = 1e8; at 1e10 what the solver reaches is asserted
-(see the test).
+verified reference up to cond(P) = 1e8; at 1e10, within 20 times the error of one
+float64 solve of the right KKT system (`testing.float64_floor`, up to ~1e-7 there).
 """
 
 import functools
@@ -145,18 +145,14 @@ def test_controller_float32(controller):
     data, sol = controller
     args = [jnp.asarray(v, jnp.float32) for v in data[:7]]
     sol32 = jax.tree.map(np.asarray, _batched()(*args))
-    # Float32 is not exact on every controller QP: with slack-dominated rows
-    # (multipliers ~1e5) the working-set Gram matrix is too ill-conditioned, and the
-    # solver either flags the instance INACCURATE or is off by up to ~0.2 (relative).
-    assert np.all(np.isin(sol32.status, [qp.SOLVED, qp.INACCURATE]))
-    ok = sol32.status == qp.SOLVED
-    assert ok.mean() >= 0.95
+    # With slack-dominated rows (multipliers ~1e5) the working-set Gram matrix is
+    # ill-conditioned for float32; refining each step's direction against it keeps the
+    # working set right (without: ~1% INACCURATE and errors up to ~2 on 4096 QPs).
+    assert np.all(sol32.status == qp.SOLVED)
     rel = np.abs(sol32.x - sol.x).max(1) / (1.0 + np.abs(sol.x).max(1))
-    slack = data.kind == testing.CONTROLLER_KINDS.index("slack")
     assert np.median(rel) <= 1e-5
-    assert np.mean(rel[ok] <= 1e-4) >= 0.98
-    assert rel[ok & ~slack].max() <= 1e-2
-    assert rel[ok & slack].max() <= 0.5
+    assert np.mean(rel <= 1e-4) >= 0.99
+    assert rel.max() <= 1e-3
     assert np.all(np.isfinite(sol32.x))
 
 
@@ -178,19 +174,17 @@ def dense():
 def test_dense_ik_sized_against_reference(dense):
     for data, sol in dense:
         rel = np.abs(sol.x - data.x).max(1) / (1.0 + np.abs(data.x).max(1))
+        assert np.all(sol.status == qp.SOLVED)
         ok = data.cond <= 1e8
-        assert np.all(sol.status[ok] == qp.SOLVED)
         assert rel[ok].max() <= 1e-8, rel[ok].max()
+        # cond(P) = 1e10: one float64 solve of the right KKT system is itself off by up
+        # to ~1e-7 (`data.floor`); the solver must reach that floor, within a factor of
+        # 20 (two backward-stable paths differ by a small factor), on every instance.
+        allowed = np.maximum(1e-8, 20.0 * data.floor)
+        assert np.all(rel <= allowed), (rel / allowed).max()
+        assert np.median(rel[~ok]) <= 1e-8
         res = kkt_residual(data.P, data.q, data.A, data.l, data.u, sol.x, sol.y)
-        assert res[ok].max() <= 1e-8
-        # cond(P) = 1e10 with up to n - 1 active rows: the Gram matrix of the working set
-        # in the scaled space reaches ~1e12 and the rank-one updates of its inverse drift;
-        # most instances are still exact, the worst is off by ~1e-3 (DAQP, which updates
-        # an LDL' factor instead: ~1e-8).
-        ill = ~ok
-        assert np.median(rel[ill]) <= 1e-8
-        assert rel[ill].max() <= 1e-2
-        assert np.all(np.isfinite(sol.x))
+        assert res.max() <= 1e-8
 
 
 def test_dense_batch1_vmap_and_warm_start_agree(dense):

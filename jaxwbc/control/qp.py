@@ -47,15 +47,21 @@ is row s; with m > n (IK-sized problems: at most n rows can be independent) an a
 row takes the first empty slot and its normal is copied into the slot, so M is (n, n)
 instead of (m, m). One iteration is O(m n + K n + K^2) work with fixed shapes and no
 factorisation (measured on dense QPs at (n, m) = (6, 24) / (18, 48), batch 240: 4x /
-2.6x faster than the (m, m) form; the controller QP, m = 9 <= n, is unchanged). A
-final iterative refinement of the working-set system (y += M (b_S - C_S z), a step
-kept only where it does not grow the residual) removes the rounding drift of the
-updates, so in float64 the result is exact to ~1e-10 whatever the size of the
-multipliers (slack-dominated rows of the controller QP have multipliers ~1e5, where
-first-order methods fail). The limit of updating an inverse: with a dense P of
-condition 1e10 and nearly n active rows, the scaled Gram matrix reaches ~1e12 and a
-few such instances end on a wrong working set (off by up to ~1e-3, most flagged
-INACCURATE); DAQP, which updates an LDL' factor, stays at ~1e-8 there.
+2.6x faster than the (m, m) form; the controller QP, m = 9 <= n, is unchanged).
+
+Updating an inverse drifts where the working set is ill-conditioned (a dense P of
+condition 1e10 with nearly n active rows: a scaled Gram matrix of ~1e12; slack rows
+of the controller QP in float32). Two refinements keep it exact. Each step refines
+its dual direction once against the Gram matrix itself, ru += M (Ĉ n_p - Ĉ Ĉ' ru)
+(two more matrix-vector products), so that the primal direction stays orthogonal to
+the working set; without it 2-3% of the dense QPs at cond 1e10 ended on a wrong
+working set (off by up to ~1e-3) and ~1% of the float32 controller QPs were
+INACCURATE. And a final iterative refinement of the working-set system
+(y += M (b_S - C_S z), a step kept only where it does not grow the residual) removes
+what drift is left, so in float64 the result is exact to ~1e-10 whatever the size of
+the multipliers (slack-dominated rows of the controller QP have multipliers ~1e5,
+where first-order methods fail), and at cond(P) = 1e10 it is as close as one float64
+solve of the right KKT system gets (`testing.float64_floor`, ~1e-8..1e-7).
 
 Under `jax.vmap`, a plain batched while loop would run every instance for as many
 iterations as the slowest needs (~3x the mean here). A custom vmap rule instead runs
@@ -115,7 +121,8 @@ NON_FINITE = 3
 INACCURATE = 4
 """The method stopped as solved, but the returned point violates a row by more than
 1e3 times the tolerance: the working set was too ill-conditioned for the precision
-(seen in float32 on slack-dominated controller QPs, never in float64 in the tests)."""
+(not seen in the tests since each step refines its direction; before, in float32 on
+slack-dominated controller QPs and in float64 on dense QPs at cond(P) = 1e10)."""
 
 _RUNNING = -1
 _STEPS_PER_REFILL = 3
@@ -309,7 +316,13 @@ def _step(rows: _Rows, z0, *, nb, dep_tol, max_iter, st: _State) -> _State:
         c_p = jnp.where(p < m, c_p, (jnp.arange(n) == p - m).astype(dtype))
     n_p = p_sgn * c_p
     b_p = jnp.where(p_sgn > 0, rows.lo[p], -rows.hi[p])
-    ru_g = linalg.mm(st.M, linalg.mm(N, n_p * free))
+    Nn = linalg.mm(N, n_p * free)
+    ru_g = linalg.mm(st.M, Nn)
+    # One refinement step against the Gram matrix itself, not only its updated inverse:
+    # where the working set is ill-conditioned the rank-one updates of M drift, and
+    # without it d would not stay orthogonal to the working set, its rows would wander
+    # off their bounds and the loop could stop on a wrong working set.
+    ru_g = ru_g + linalg.mm(st.M, Nn - linalg.mm(N, linalg.mm(ru_g, N) * free))
     ct_r = linalg.mm(ru_g, N)
     d = (n_p - ct_r) * free
     ru = jnp.concatenate([ru_g, fix * (n_p - ct_r)]) if nb else ru_g
