@@ -308,13 +308,18 @@ def float64_floor(P, q, A, l, u, active, x_ref) -> float:
     1e10 that is above 1e-8 for some instances, for any float64 solver (DAQP included).
     Returns |x - x_ref|_inf / (1 + |x_ref|_inf).
     """
+    K, rhs = _kkt_system(P, q, A, l, u, active)
+    x = np.linalg.solve(K, rhs)[: q.shape[0]]
+    return float(np.abs(x - x_ref).max() / (1.0 + np.abs(x_ref).max()))
+
+
+def _kkt_system(P, q, A, l, u, active):
+    """[[P, A_S'], [A_S, 0]] and (-q, b_S) of the active set S, b_S its active bounds."""
     on = active != 0
     A_s = A[on]
     k = A_s.shape[0]
     K = np.block([[P, A_s.T], [A_s, np.zeros((k, k))]])
-    rhs = np.concatenate([-q, np.where(active < 0, l, u)[on]])
-    x = np.linalg.solve(K, rhs)[: q.shape[0]]
-    return float(np.abs(x - x_ref).max() / (1.0 + np.abs(x_ref).max()))
+    return K, np.concatenate([-q, np.where(active < 0, l, u)[on]])
 
 
 def kkt_reference(P, q, A, l, u, active, tol: float = 1e-12):
@@ -338,11 +343,7 @@ def kkt_reference(P, q, A, l, u, active, tol: float = 1e-12):
     ext = np.longdouble
     n = q.shape[0]
     on = active != 0
-    A_s = A[on]
-    b_s = np.where(active < 0, l, u)[on]
-    k = A_s.shape[0]
-    K = np.block([[P, A_s.T], [A_s, np.zeros((k, k))]])
-    rhs = np.concatenate([-q, b_s])
+    K, rhs = _kkt_system(P, q, A, l, u, active)
     K_ext, rhs_ext = K.astype(ext), rhs.astype(ext)
     sol = np.linalg.solve(K, rhs).astype(ext)
     for _ in range(4):

@@ -28,7 +28,11 @@ from jaxwbc.control.robot import Robot
 
 
 def twist_from_wheels(robot: Robot, wheel_speeds) -> tuple[float, float]:
-    """(v m/s, omega rad/s) of a differential drive from (left, right) rad/s."""
+    """(v m/s, omega rad/s) of a differential drive from (left, right) rad/s.
+
+    The host-float twin of `kinematics.unicycle_velocity`: it runs on the loop's thread
+    every period, where jax scalar operations would each cost a dispatch.
+    """
     r, L = float(robot.wheel_radius), float(robot.wheel_separation)
     left, right = (float(w) for w in wheel_speeds)
     return r * (right + left) / 2, r * (right - left) / L
