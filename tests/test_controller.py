@@ -59,6 +59,7 @@ def closed_loop(params, forces, obstacles, obstacle_mask, velocity0=None):
             "tank": info.tank_energy,
             "power": info.power,
             "clipped": info.tank_clipped,
+            "energy_scale": info.energy_scale,
             "distance": info.distance,
             "h_outer": info.h_outer_cylinder,
             "h_inner": info.h_inner_cylinder,
@@ -92,14 +93,14 @@ def test_adaptation_law_matches_hand_computed_values():
     # alpha_d = 20, beta = 0.5, eta = 0.2. The wrench is chosen so that the desired
     # acceleration (F - D_f xd) / M_f takes the values below.
     velocity = np.array([0.5, 0.5, 0.0, -1.0, 1.0, 1.0])
-    desired = np.array([0.4, -2.0, 1.0, -3.0, 10.0, -20.0])
+    desired = np.array([0.4, -0.25, 1.0, -3.0, 10.0, -20.0])
     mass_f = np.array([4.0, 4, 4, 10, 10, 10])
     damping_f = np.array([20.0, 20, 20, 50, 50, 50])
     force = mass_f * desired + damping_f * velocity
     adapted = admittance.adapt(PARAMS.admittance, jnp.asarray(velocity), jnp.asarray(force))
     expected_damping = [
         20 - 10 * 0.4,  # accelerating: 16
-        20 + 20 * 2.0,  # decelerating: 60
+        20 + 20 * 0.25,  # decelerating: 25
         20 - 10 * 1.0,  # a push from rest counts as accelerating: 10
         50 - 10 * 3.0,  # accelerating (both negative): 20
         12.5,  # accelerating, 50 - 100 < damping_min: clamped
@@ -107,11 +108,11 @@ def test_adaptation_law_matches_hand_computed_values():
     ]
     expected_mass = [
         4 * 16 / 20,  # 3.2
-        (4 / 20) * (1 - 0.5 * (1 - np.exp(-0.2 * 40))) * 60,  # 6 + 6 e^-8
+        (4 / 20) * (1 - 0.5 * (1 - np.exp(-0.2 * 5))) * 25,  # 3.42: below M_f, as printed
         4 * 10 / 20,  # 2
         10 * 20 / 50,  # 4
         2.5,  # 10 * (-50) / 50 < mass_min: clamped
-        40.0,  # 0.2 * (1 - 0.5 (1 - e^-80)) * 450 = 45 > mass_max: clamped
+        10.0,  # from the clamped D: 0.2 * (1 - 0.5 (1 - e^-30)) * 200 = 20 > M_f: bounded
     ]
     np.testing.assert_allclose(adapted.damping, expected_damping, rtol=1e-14)
     np.testing.assert_allclose(adapted.mass, expected_mass, rtol=1e-14)
@@ -183,7 +184,10 @@ def test_tank_never_drops_below_eps_and_energy_balances(
     velocity0 = jnp.zeros(6).at[0].set(initial_speed)
     log = closed_loop(params, forces, *no_obstacles(), velocity0)
     tank = np.asarray(log["tank"])
-    assert tank.min() >= float(params.tank.energy_min) - 1e-9
+    # The tank holds the measured work; the row predicts it to first order in dt (the
+    # base's arc and J's change over a step are second order: <= 1e-4 J measured here
+    # with 80 N and fast turns), so the floor holds to that, not to rounding.
+    assert tank.min() >= float(params.tank.energy_min) - 5e-4
     balance = float(params.tank.energy_init) + np.cumsum(
         DT * np.asarray(log["power"]) - np.asarray(log["clipped"])
     )
@@ -198,8 +202,13 @@ def test_tank_row_binds_when_the_operator_pulls_against_the_motion():
     forces = constant_force([-40.0, 0.0, 0.0, 0, 0, 0], PASSIVITY_STEPS)
     log = closed_loop(params, forces, *no_obstacles(), jnp.zeros(6).at[0].set(0.5))
     tank = np.asarray(log["tank"])
-    assert tank.min() >= float(params.tank.energy_min) - 1e-9
+    # The tank is charged with the measured work, which differs from the row's
+    # prediction dt F . J qdot by the change of J over the step: second order in dt
+    # (5e-8 J here), so the floor holds to 1e-6 J, not to rounding.
+    assert tank.min() >= float(params.tank.energy_min) - 1e-6
     assert tank.min() <= float(params.tank.energy_min) + 1e-6  # the row was active
+    # at the floor the tank scales the admittance's own velocity (no period-2 loop)
+    assert np.asarray(log["energy_scale"]).min() < 1.0
 
 
 # --- safety in closed loop -----------------------------------------------------------

@@ -37,13 +37,28 @@ Discrete-time choices:
 - Accelerating when xdd_d xd >= 0: a push from rest (xd = 0) is the start of an
   acceleration, so it meets the lowered damping; with no push at rest |xdd_d| = 0 and
   D = D_f in either branch.
-- M follows the unclamped D of its branch; then both are clamped.
-- Integration holds F, M and D constant over the step and integrates exactly
-  (zero-order hold): xd_{k+1} = e^{-a} xd_k + (dt / M) phi(a) F with a = D dt / M and
-  phi(a) = (1 - e^{-a}) / a. The factor e^{-a} lies in (0, 1) for every M > 0, D > 0 and
-  dt > 0, so the scheme is unconditionally stable and never overshoots the steady state
-  F / D, unlike explicit Euler (unstable for dt > 2 M / D) — the adapted M can be small.
-  xdd_k = (xd_{k+1} - xd_k) / dt is the mean acceleration over the step.
+- D is clamped first and M follows the clamped D. The decelerating M is bounded by
+  M_f: the printed law makes it exceed M_f once D rises by more than ~19 N s/m above
+  D_f, against its own intent ("the load does not feel heavier"), and following the
+  unclamped D (220 N s/m at a stiff hand's reversal) made M jump from 3.5 to 16 kg
+  within 10 ms. Then M is clamped to [mass_min, mass_max].
+
+Passivity of the time-varying mass (`advance`). With the storage S = 1/2 M xd^2 per
+axis, M xdd + D xd = F gives dS/dt = F xd - (D - dM/dt / 2) xd^2: the admittance is
+passive only while dM/dt <= 2 D. A growing mass at constant velocity is energy created
+(1/2 dM xd^2), and a saturated hand that meets a mass jumping up at every reversal is
+pumped into a limit cycle. The discrete law keeps the exact inequality instead:
+- step k integrates with the mass chosen at step k-1 and this step's D (M, D, F held);
+  the exact solution dissipates D int xd^2 dt over the step, in closed form;
+- then the mass changes, with the velocity kept, to the law's M_k but never more than
+      M_k <= M_{k-1} + 2 D int xd^2 dt / xd_{k+1}^2,
+  the discrete form of dM/dt <= 2 D: the jump's 1/2 (M_k - M_{k-1}) xd_{k+1}^2 is at
+  most what the step dissipated (a falling mass only removes energy).
+So every step satisfies S_{k+1} - S_k <= F (x_{k+1} - x_k), whatever the gains and the
+inputs (tests/test_stability.py checks it on random inputs): the admittance alone is
+passive. The mass acts one step (dt) after the intention that set it. Keeping the
+momentum through a growing mass (also exact) was measured and not kept: its velocity
+cuts, up to 30% in a step, tripled the far end's jerk.
 """
 
 from __future__ import annotations
@@ -112,6 +127,10 @@ class AdmittanceParams(ParamGroup):
         [80.0, 80.0, 80.0, 200.0, 200.0, 200.0], shape=(N_TWIST,), unit=_DAMPING_UNIT,
         ge="damping_default", doc="upper clamp of the adapted damping",
     )  # fmt: skip
+    smoothing: jax.Array = param(
+        0.02, unit="s", ge=0,
+        doc="time constant of a first-order lag on the law's M and D (0: none)",
+    )  # fmt: skip
     adaptation: str = flag(
         "per_axis", "per_axis: each task axis its own intention and |xdd_i|; vector: the "
         "paper's printed law, one intention from xdd . xd and |xdd| on every axis",
@@ -135,7 +154,8 @@ def desired_acceleration(
 
 
 def adapt(params: AdmittanceParams, velocity: jax.Array, force: jax.Array) -> Adaptation:
-    """Mass and damping from the intention of each axis (module docstring)."""
+    """The law's mass and damping from the intention of each axis (module docstring);
+    `advance` bounds the mass's growth."""
     mass_f, damping_f = params.mass_default, params.damping_default
     acceleration = desired_acceleration(params, velocity, force)
     if params.adaptation == "vector":  # static: the paper's law as printed
@@ -146,19 +166,68 @@ def adapt(params: AdmittanceParams, velocity: jax.Array, force: jax.Array) -> Ad
     else:
         accelerating = acceleration * velocity >= 0
         magnitude = jnp.abs(acceleration)
-    damping_acc = damping_f - params.alpha_a * magnitude
-    damping_dec = damping_f + params.alpha_d * magnitude
+    damping = jnp.where(
+        accelerating, damping_f - params.alpha_a * magnitude, damping_f + params.alpha_d * magnitude
+    )
+    damping = jnp.clip(damping, params.damping_min, params.damping_max)
     ratio = mass_f / damping_f
-    mass_acc = ratio * damping_acc
-    mass_dec = (
-        ratio * (1 - params.beta * (1 - jnp.exp(-params.eta * (damping_dec - damping_f))))
-    ) * damping_dec
-    damping = jnp.where(accelerating, damping_acc, damping_dec)
-    mass = jnp.where(accelerating, mass_acc, mass_dec)
+    mass_acc = ratio * damping
+    mass_dec = jnp.minimum(
+        ratio * (1 - params.beta * (1 - jnp.exp(-params.eta * (damping - damping_f)))) * damping,
+        mass_f,
+    )
+    mass = jnp.clip(jnp.where(accelerating, mass_acc, mass_dec), params.mass_min, params.mass_max)
     return Adaptation(
-        mass=jnp.clip(mass, params.mass_min, params.mass_max),
-        damping=jnp.clip(damping, params.damping_min, params.damping_max),
+        mass=mass,
+        damping=damping,
         intention=jnp.where(accelerating, ACCELERATING, DECELERATING).astype(jnp.int32),
+    )
+
+
+class Step(NamedTuple):
+    """One step of the variable admittance (`advance`)."""
+
+    velocity: jax.Array  # (N_TWIST,) xd_{k+1}
+    acceleration: jax.Array  # (N_TWIST,) mean over the step
+    mass: jax.Array  # (N_TWIST,) M_k: the next step integrates with it
+    damping: jax.Array  # (N_TWIST,) D_k, used in this step
+    intention: jax.Array  # (N_TWIST,) int32
+    dissipated: jax.Array  # (N_TWIST,) J: D int xd^2 dt over the step
+
+
+def advance(params: AdmittanceParams, mass, damping, velocity, force, dt) -> Step:
+    """Integrate one step with the previous `mass` and the law's damping, then move the
+    mass towards the law's, within the passivity bound (module docstring). `mass` and
+    `damping` are the previous step's."""
+    adapted = adapt(params, velocity, force)
+    gain = -jnp.expm1(-dt / jnp.maximum(params.smoothing, jnp.finfo(force.dtype).tiny))
+    target_mass = mass + gain * (adapted.mass - mass)
+    damping = damping + gain * (adapted.damping - damping)
+    adapted = adapted._replace(mass=target_mass)
+    new_velocity, acceleration = integrate(mass, damping, velocity, force, dt)
+    dissipated = damping * squared_velocity_integral(mass, damping, velocity, force, dt)
+    end_sq = new_velocity * new_velocity
+    bounded = end_sq > jnp.finfo(end_sq.dtype).tiny
+    growth = 2 * dissipated / jnp.where(bounded, end_sq, 1.0)
+    new_mass = jnp.where(bounded, jnp.minimum(adapted.mass, mass + growth), adapted.mass)
+    return Step(new_velocity, acceleration, new_mass, damping, adapted.intention, dissipated)
+
+
+def storage(mass, velocity) -> jax.Array:
+    """(N_TWIST,) the admittance's kinetic energy 1/2 M xd^2 per axis (J)."""
+    return 0.5 * mass * velocity * velocity
+
+
+def squared_velocity_integral(mass, damping, velocity, force, dt) -> jax.Array:
+    """int_0^dt xd(t)^2 dt of the exact zero-order-hold solution (M, D, F held).
+
+    xd(t) = c + (xd_0 - c) e^{-D t / M} with c = F / D, so the integral is
+    dt (c^2 + 2 c (xd_0 - c) phi(a) + (xd_0 - c)^2 phi(2 a)), a = D dt / M."""
+    a = damping * dt / mass
+    steady = force / damping
+    transient = velocity - steady
+    return dt * (
+        steady * steady + 2 * steady * transient * _phi(a) + transient * transient * _phi(2 * a)
     )
 
 

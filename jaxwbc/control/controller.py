@@ -5,7 +5,7 @@ One control step (`step`) turns a sensor reading into wheel and joint speed comm
     wrench F_e --adapt--> M, D --integrate--> xd_a --J_m^+--> qdot_adm
     CBF rows (safety, cylinders, joint limits) + tank row + speed bounds
     qdot = argmin ||qdot - qdot_adm||_W^2 + sum_m l_m delta_m^2   s.t. the rows
-    tank  T <- min(T_max, T + dt F_e . J_m qdot)
+    tank  T <- min(T_max, T + W), W the work of the last reading on the measured motion
 
 `Params` composes the parameters of the components, each declared and validated in its
 own module: `admittance.AdmittanceParams`, `tank.TankParams`, `barriers.BarrierParams`,
@@ -14,8 +14,15 @@ in `problem`.
 
 Discrete-time and design choices (see also `admittance`, `barriers`, `tank`):
 - The admittance is integrated on its own (the paper's virtual dynamics): the QP's
-  result does not feed back into it. Feeding back the achieved twist J_m qdot instead
-  (an anti-windup) was tried and rejected: when a speed bound binds, the joint-space
+  result does not feed back into it, except where the tank limits it: then its velocity
+  is scaled down along its own direction before the QP (`tank.energy_limited_scale`),
+  so the tank row does not bend the command and the state follows what is implemented.
+- The mass is passive by construction (`admittance.advance`): a step integrates with
+  the previous step's mass, whose growth is bounded by what the damping dissipated.
+- The tank is charged with the work of the reading on the measured tool motion
+  (`tank.port_work`), from the pose of the previous step to this one's.
+- Feeding back the achieved twist J_m qdot everywhere (an anti-windup) was tried and
+  rejected: when a speed bound binds, the joint-space
   cost's compromise has spurious angular components, which the admittance then keeps
   as its own velocity. The admittance is damped, so it cannot wind up beyond F / D.
 - qdot_adm is the W-weighted damped pseudo-inverse (see `problem`).
@@ -283,6 +290,9 @@ class State(NamedTuple):
     qdot: jax.Array  # (N_QDOT,) rad/s: the last command (wheels, then joints)
     qp: qp.Solution  # last QP solution: the warm start of the next solve
     time: jax.Array  # () s: time of the last observation
+    wrench: jax.Array  # (6,) the last reading, held over the period that follows
+    tool_position: jax.Array  # (3,) m: the tool point at the last observation, world
+    tool_rotation: jax.Array  # (3, 3) R_world_tool at the last observation
 
 
 class Command(NamedTuple):
@@ -303,7 +313,8 @@ class Info(NamedTuple):
     slack: jax.Array  # (k + 2 + N_JOINTS,) slacks: safety, cylinders, joints
     tank_energy: jax.Array  # () J after the step
     tank_clipped: jax.Array  # () J cut off at T_max this step
-    power: jax.Array  # () W: F_e . J_m qdot
+    power: jax.Array  # () W: the port's measured power over the last period, W_k / dt
+    energy_scale: jax.Array  # () in [0, 1]: the tank's scaling of the admittance velocity
     intention: jax.Array  # (6,) int32: +1 accelerating, -1 decelerating
     mass: jax.Array  # (6,)
     damping: jax.Array  # (6,)
@@ -321,8 +332,8 @@ def _cbf_rows(obs: Observation) -> int:
 
 def init(params: Params, robot: Robot, obs: Observation) -> State:
     """Controller state at rest: default M and D, the initial tank energy."""
-    del robot  # the state's shapes depend only on the observation's
     dtype = obs.wrench.dtype
+    p_tool, R_tool = kinematics.tool_pose(robot, obs.base_pose, obs.q_arm)
     zeros = jnp.zeros((N_TWIST,), dtype)
     return State(
         velocity=zeros,
@@ -333,6 +344,9 @@ def init(params: Params, robot: Robot, obs: Observation) -> State:
         qdot=jnp.zeros((N_QDOT,), dtype),
         qp=problem.empty_solution(_cbf_rows(obs), dtype),
         time=jnp.asarray(obs.time, dtype),
+        wrench=jnp.zeros((N_TWIST,), dtype),
+        tool_position=jnp.asarray(p_tool, dtype),
+        tool_rotation=jnp.asarray(R_tool, dtype),
     )
 
 
@@ -370,18 +384,28 @@ def step(
         >>> obs = jaxwbc.Observation.create([5.0, 0, 0, 0, 0, 0], [0, 0, 0], robot.q_home)
         >>> state = jaxwbc.init(params, robot, obs)
         >>> command, state, info = jaxwbc.step(params, robot, state, obs, 0.002)
-        >>> int(info.fault), bool(info.power > 0)
+        >>> int(info.fault), bool(info.admittance_velocity[0] > 0)
         (0, True)
     """
     obs, finite = _sanitise(obs)
     kin = kinematics.whole_body(robot, obs.base_pose, obs.q_arm)
     J = kin.jacobian
 
-    adapted = admittance.adapt(params.admittance, state.velocity, obs.wrench)
-    velocity_a, acceleration = admittance.integrate(
-        adapted.mass, adapted.damping, state.velocity, obs.wrench, dt
+    work = tank.port_work(
+        state.wrench, state.tool_position, state.tool_rotation, kin.p_world_tool, kin.R_world_tool
     )
+    energy, clipped = tank.update(params.tank, state.tank_energy, work)
+
+    adapted = admittance.advance(
+        params.admittance, state.mass, state.damping, state.velocity, obs.wrench, dt
+    )
+    velocity_a = adapted.velocity
     qdot_adm = problem.admittance_qdot(params.motion, J, velocity_a)
+    scale = tank.energy_limited_scale(
+        params.tank, energy, dt * jnp.sum(obs.wrench * linalg.mm(J, qdot_adm))
+    )
+    velocity_a, qdot_adm = scale * velocity_a, scale * qdot_adm
+    acceleration = (velocity_a - state.velocity) / dt
 
     safety, distance = barriers.plank_safety(
         params.barriers,
@@ -395,27 +419,30 @@ def step(
     cylinders = barriers.workspace_cylinders(params.barriers, kin)
     joints = barriers.joint_limits(params.barriers, obs.q_arm)
     rows = barriers.stack(safety, cylinders, joints)
-    tank_normal, tank_lower = tank.passivity_row(params.tank, state.tank_energy, obs.wrench, J, dt)
+    tank_normal, tank_lower = tank.passivity_row(params.tank, energy, obs.wrench, J, dt)
     solution = problem.solve(
         problem.assemble(params.motion, rows, tank_normal, tank_lower, qdot_adm), state.qp
     )
 
     healthy = finite & (solution.status == qp.SOLVED)
     qdot = jnp.where(healthy, solution.x[:N_QDOT], 0.0)
-    twist = linalg.mm(J, qdot)
-    power = jnp.sum(obs.wrench * twist)
-    energy, clipped = tank.update(params.tank, state.tank_energy, power, dt)
 
     keep = lambda new, old: jnp.where(healthy, new, old)  # noqa: E731
+    # The port's work happened whatever the solver did; only a reading that is not
+    # finite cannot be counted (its period is counted with the next good one).
+    measured = lambda new, old: jnp.where(finite, new, old)  # noqa: E731
     new_state = State(
         velocity=keep(velocity_a, state.velocity),
         acceleration=keep(acceleration, state.acceleration),
         mass=keep(adapted.mass, state.mass),
         damping=keep(adapted.damping, state.damping),
-        tank_energy=keep(energy, state.tank_energy),
+        tank_energy=measured(energy, state.tank_energy),
         qdot=qdot,
         qp=jax.tree.map(keep, solution, state.qp),
         time=obs.time,
+        wrench=measured(obs.wrench, state.wrench),
+        tool_position=measured(kin.p_world_tool, state.tool_position),
+        tool_rotation=measured(kin.R_world_tool, state.tool_rotation),
     )
     fault = jnp.where(finite, 0, FAULT_NON_FINITE_OBSERVATION) | jnp.where(
         finite & (solution.status != qp.SOLVED), FAULT_QP, 0
@@ -428,8 +455,9 @@ def step(
         h_joint_limits=joints.value,
         slack=jnp.where(healthy, solution.x[N_QDOT:], 0.0),
         tank_energy=new_state.tank_energy,
-        tank_clipped=jnp.where(healthy, clipped, 0.0),
-        power=jnp.where(healthy, power, 0.0),
+        tank_clipped=jnp.where(finite, clipped, 0.0),
+        power=jnp.where(finite, work / dt, 0.0),
+        energy_scale=scale,
         intention=adapted.intention,
         mass=adapted.mass,
         damping=adapted.damping,

@@ -87,7 +87,8 @@ _INFO_DOC = {
     "slack": ("", "CBF slacks: safety, cylinders, joints"),
     "tank_energy": ("J", ""),
     "tank_clipped": ("J", "energy cut off at T_max this step"),
-    "power": ("W", "F_e . J_m qdot"),
+    "power": ("W", "the port's measured power over the last period"),
+    "energy_scale": ("", "the tank's scaling of the admittance velocity, in [0, 1]"),
     "intention": ("", "+1 accelerating, -1 decelerating, per task axis"),
     "mass": ("kg, kg m^2", "per task axis"),
     "damping": ("N s/m, N m s/rad", "per task axis"),
@@ -105,6 +106,9 @@ _STATE_DOC = {
     "tank_energy": ("J", ""),
     "qdot": ("rad/s", "last command"),
     "time": ("s", ""),
+    "wrench": ("N (0:3), N m (3:6)", "the last reading, world, torque about the tool point"),
+    "tool_position": ("m", "world: the tool point at the last reading"),
+    "tool_rotation": ("", "R_world_tool at the last reading, row-major"),
 }
 
 

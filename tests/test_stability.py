@@ -1,0 +1,166 @@
+"""Stability with every operator: the variable admittance's energy, not only its tank.
+
+A tank keeps the port passive, but a passive loop can still cycle: a saturated hand is a
+nearly lossless relay, and a mass that jumps up at every reversal pumped it (a 1.4 Hz
+limit cycle at +-94 mm on two operators of the 0.25 m segment sweep). These tests hold
+the law to the energy inequality per step and the closed loop to a settled response.
+"""
+
+from __future__ import annotations
+
+import jax
+import jax.numpy as jnp
+import numpy as np
+import pytest
+from hypothesis import HealthCheck, given, settings
+from hypothesis import strategies as st
+
+import jaxwbc
+from jaxwbc.control import admittance
+
+PARAMS = jaxwbc.Params.default()
+HAND_LIMIT = 25.0  # N: the simulated operator's force limit
+
+
+def one_axis_loop(law: admittance.AdmittanceParams, stiffness, damping, position, speed, dt, T):
+    """The law and a saturated spring-damper hand holding the load at 0, on one axis (no
+    QP, tank or kinematics); the robot tracks the admittance exactly. Positions (n,)."""
+    zeros = jnp.zeros(6)
+
+    def body(carry, _):
+        x, mass, damp, velocity = carry
+        hand = jnp.clip(-stiffness * x - damping * velocity[0], -HAND_LIMIT, HAND_LIMIT)
+        step = admittance.advance(law, mass, damp, velocity, zeros.at[0].set(hand), dt)
+        x = x + dt * step.velocity[0]
+        return (x, step.mass, step.damping, step.velocity), x
+
+    start = (jnp.asarray(position), law.mass_default, law.damping_default, zeros.at[0].set(speed))
+    _, xs = jax.lax.scan(body, start, None, length=int(round(T / dt)))
+    return np.asarray(xs)
+
+
+@pytest.mark.parametrize("adaptation", ["per_axis", "vector"])
+@pytest.mark.parametrize("dt", [0.0005, 0.002, 0.004])
+@pytest.mark.parametrize("kick", ["position", "speed"])
+def test_a_stiff_saturated_hand_settles_with_the_shipped_law(adaptation, dt, kick):
+    # K = 1000 N/m, B = 5 N s/m at the 25 N limit: the law as it was (the mass following
+    # the unclamped damping, no passivity bound) cycles at +-111 mm here.
+    law = PARAMS.replace(adaptation=adaptation).validate().admittance
+    position, speed = (0.1, 0.0) if kick == "position" else (0.0, 1.0)
+    xs = one_axis_loop(law, 1000.0, 5.0, position, speed, dt, 10.0)
+    tail = xs[-int(round(2.0 / dt)) :]
+    assert 0.5 * (tail.max() - tail.min()) < 1e-3
+
+
+def _exact_step(mass, damping, velocity, force, dt, substeps=2000):
+    """RK4 of M xdd + D xd = F over dt: (xd(dt), x(dt) - x(0)), the reference."""
+    h = dt / substeps
+
+    def f(v):
+        return (force - damping * v) / mass
+
+    def body(carry, _):
+        v, x = carry
+        k1 = f(v)
+        k2 = f(v + 0.5 * h * k1)
+        k3 = f(v + 0.5 * h * k2)
+        k4 = f(v + h * k3)
+        x = x + h / 6 * (v + 2 * (v + 0.5 * h * k1) + 2 * (v + 0.5 * h * k2) + (v + h * k3))
+        return (v + h / 6 * (k1 + 2 * k2 + 2 * k3 + k4), x), None
+
+    (v, x), _ = jax.lax.scan(body, (velocity, jnp.zeros_like(velocity)), None, length=substeps)
+    return v, x
+
+
+_axis = st.floats(-2.0, 2.0)
+_force = st.floats(-80.0, 80.0)
+
+
+@settings(max_examples=60, deadline=None, suppress_health_check=[HealthCheck.too_slow])
+@given(
+    velocity=st.lists(_axis, min_size=6, max_size=6),
+    force=st.lists(_force, min_size=6, max_size=6),
+    mass_fraction=st.lists(st.floats(0.0, 1.0), min_size=6, max_size=6),
+    damping_fraction=st.lists(st.floats(0.0, 1.0), min_size=6, max_size=6),
+    alpha_a=st.floats(0.0, 40.0),
+    alpha_d=st.floats(0.0, 100.0),
+    beta=st.floats(0.05, 0.95),
+    eta=st.floats(0.01, 2.0),
+    smoothing=st.sampled_from([0.0, 0.02, 0.1]),
+    dt=st.sampled_from([0.0005, 0.002, 0.01]),
+    adaptation=st.sampled_from(["per_axis", "vector"]),
+)
+def test_every_step_of_the_admittance_is_passive(
+    velocity, force, mass_fraction, damping_fraction, alpha_a, alpha_d, beta, eta, smoothing,
+    dt, adaptation,
+):  # fmt: skip
+    """S_{k+1} - S_k <= F (x_{k+1} - x_k) per axis, S = 1/2 M xd^2, against an RK4
+    reference of the step, for any previous M and D within the clamps."""
+    law = PARAMS.replace(
+        alpha_a=alpha_a, alpha_d=alpha_d, beta=beta, eta=eta, smoothing=smoothing,
+        adaptation=adaptation,
+    ).validate().admittance  # fmt: skip
+    lerp = lambda lo, hi, s: lo + (hi - lo) * jnp.asarray(s)  # noqa: E731
+    mass = lerp(law.mass_min, law.mass_max, mass_fraction)
+    damping = lerp(law.damping_min, law.damping_max, damping_fraction)
+    velocity, force = jnp.asarray(velocity), jnp.asarray(force)
+    step = admittance.advance(law, mass, damping, velocity, force, dt)
+    v_ref, dx = _exact_step(mass, step.damping, velocity, force, dt)
+    np.testing.assert_allclose(step.velocity, v_ref, rtol=1e-9, atol=1e-12)
+    stored = admittance.storage(step.mass, step.velocity) - admittance.storage(mass, velocity)
+    supplied = force * dx
+    assert np.all(np.asarray(stored - supplied) <= 1e-9 * (1 + np.abs(np.asarray(supplied))))
+    # and the damping stays within its clamps, the mass within its own
+    assert np.all((step.damping >= law.damping_min) & (step.damping <= law.damping_max))
+    assert np.all((step.mass >= law.mass_min - 1e-12) & (step.mass <= law.mass_max + 1e-12))
+
+
+@settings(max_examples=60, deadline=None)
+@given(
+    velocity=st.lists(_axis, min_size=6, max_size=6),
+    force=st.lists(_force, min_size=6, max_size=6),
+    alpha_d=st.floats(0.0, 200.0),
+    beta=st.floats(0.05, 0.95),
+    eta=st.floats(0.001, 2.0),
+)
+def test_the_decelerating_mass_never_exceeds_the_nominal_mass(velocity, force, alpha_d, beta, eta):
+    law = PARAMS.replace(alpha_d=alpha_d, beta=beta, eta=eta).validate().admittance
+    adapted = admittance.adapt(law, jnp.asarray(velocity), jnp.asarray(force))
+    decelerating = np.asarray(adapted.intention) == admittance.DECELERATING
+    mass = np.asarray(adapted.mass)
+    assert np.all(mass[decelerating] <= np.asarray(law.mass_default)[decelerating])
+
+
+# --- the two operators of the 0.25 m segment sweep that cycled ----------------------
+
+
+@pytest.fixture(scope="module")
+def segment_draws():
+    from jaxwbc.evaluate import segments
+    from jaxwbc.evaluate.run import DEFAULT_SEGMENTS
+    from jaxwbc.sim import scenario as scenario_lib
+    from jaxwbc.sim.loop import rollout
+    from jaxwbc.sim.plant import make_plant
+
+    # the evaluation's segment figure: 100 draws of seed 0, its longest-segment duration
+    duration = 2.0 + max(DEFAULT_SEGMENTS) / (0.6667 * 0.6) + 3.0
+    text = segments.SEGMENT.format(duration=duration, end=segments.START_X + 0.25)
+    scenario = scenario_lib.loads(text)
+    keys = jax.random.split(jax.random.key(0), 100)[jnp.array([13, 60])]
+    plant = make_plant("kinematic")
+    both = jax.tree.map(lambda *x: jnp.stack(x), PARAMS.fixed_admittance(), PARAMS)
+    run = jax.vmap(jax.vmap(lambda p, k: rollout(scenario, p, plant, k)[0], (None, 0)), (0, None))
+    metrics = jax.jit(run)(both, keys)
+    return metrics, float(PARAMS.tank.energy_min)
+
+
+def test_the_operators_that_cycled_now_need_less_effort_than_with_the_fixed_admittance(
+    segment_draws,
+):
+    metrics, eps = segment_draws
+    fixed, variable = np.asarray(metrics.effort_impulse)
+    assert np.all(variable < fixed)
+    jerk_fixed, jerk_variable = np.asarray(metrics.jerk_rms)
+    assert np.all(jerk_variable < 3 * jerk_fixed)
+    assert np.all(np.asarray(metrics.tank_min)[1] > eps + 1e-3)
+
