@@ -35,7 +35,7 @@ def one_axis_loop(law: admittance.AdmittanceParams, stiffness, damping, position
         return (x, step.mass, step.damping, step.velocity), x
 
     start = (jnp.asarray(position), law.mass_default, law.damping_default, zeros.at[0].set(speed))
-    _, xs = jax.lax.scan(body, start, None, length=int(round(T / dt)))
+    _, xs = jax.lax.scan(body, start, None, length=round(T / dt))
     return np.asarray(xs)
 
 
@@ -48,7 +48,7 @@ def test_a_stiff_saturated_hand_settles_with_the_shipped_law(adaptation, dt, kic
     law = PARAMS.replace(adaptation=adaptation).validate().admittance
     position, speed = (0.1, 0.0) if kick == "position" else (0.0, 1.0)
     xs = one_axis_loop(law, 1000.0, 5.0, position, speed, dt, 10.0)
-    tail = xs[-int(round(2.0 / dt)) :]
+    tail = xs[-round(2.0 / dt) :]
     assert 0.5 * (tail.max() - tail.min()) < 1e-3
 
 
@@ -163,4 +163,3 @@ def test_the_operators_that_cycled_now_need_less_effort_than_with_the_fixed_admi
     jerk_fixed, jerk_variable = np.asarray(metrics.jerk_rms)
     assert np.all(jerk_variable < 3 * jerk_fixed)
     assert np.all(np.asarray(metrics.tank_min)[1] > eps + 1e-3)
-

@@ -54,6 +54,13 @@ pumped into a limit cycle. The discrete law keeps the exact inequality instead:
       M_k <= M_{k-1} + 2 D int xd^2 dt / xd_{k+1}^2,
   the discrete form of dM/dt <= 2 D: the jump's 1/2 (M_k - M_{k-1}) xd_{k+1}^2 is at
   most what the step dissipated (a falling mass only removes energy).
+- M and D approach the law's values through a first-order lag of `smoothing` (10 ms):
+  at a reversal the law drops D from ~60 to 5 N s/m and M from 4 to 1 kg within one
+  step, a jump of the acceleration that a stiff hand answers. Measured on the two
+  operators that cycled: far-end RMS jerk 3.1x the fixed admittance's without the lag,
+  2.5x with 10 ms, 2.3x with 20 ms; on the stress scenario 20 ms left 2 of 200 draws
+  oscillating, 5 and 10 ms none. A convex combination keeps D within its clamps and the
+  lagged M still meets the bound below.
 So every step satisfies S_{k+1} - S_k <= F (x_{k+1} - x_k), whatever the gains and the
 inputs (tests/test_stability.py checks it on random inputs): the admittance alone is
 passive. The mass acts one step (dt) after the intention that set it. Keeping the
@@ -128,8 +135,16 @@ class AdmittanceParams(ParamGroup):
         ge="damping_default", doc="upper clamp of the adapted damping",
     )  # fmt: skip
     smoothing: jax.Array = param(
-        0.02, unit="s", ge=0,
+        0.01, unit="s", ge=0,
         doc="time constant of a first-order lag on the law's M and D (0: none)",
+    )  # fmt: skip
+    oscillation_threshold: jax.Array = param(
+        3.0, unit="N", gt=0,  # control.oscillation.DETECTION_THRESHOLD
+        doc="the oscillation index above which the law returns to M_f, D_f (control.oscillation)",
+    )  # fmt: skip
+    oscillation_observer: bool = flag(
+        False, "return the law to M_f, D_f while the oscillation index is above its "
+        "threshold (control.oscillation; off by default: measured, it made things worse)",
     )  # fmt: skip
     adaptation: str = flag(
         "per_axis", "per_axis: each task axis its own intention and |xdd_i|; vector: the "
@@ -195,11 +210,16 @@ class Step(NamedTuple):
     dissipated: jax.Array  # (N_TWIST,) J: D int xd^2 dt over the step
 
 
-def advance(params: AdmittanceParams, mass, damping, velocity, force, dt) -> Step:
+def advance(params: AdmittanceParams, mass, damping, velocity, force, dt, calm=False) -> Step:
     """Integrate one step with the previous `mass` and the law's damping, then move the
     mass towards the law's, within the passivity bound (module docstring). `mass` and
-    `damping` are the previous step's."""
+    `damping` are the previous step's; with `calm` (the oscillation observer fired) the
+    targets are M_f and D_f instead of the law's."""
     adapted = adapt(params, velocity, force)
+    adapted = adapted._replace(
+        mass=jnp.where(calm, params.mass_default, adapted.mass),
+        damping=jnp.where(calm, params.damping_default, adapted.damping),
+    )
     gain = -jnp.expm1(-dt / jnp.maximum(params.smoothing, jnp.finfo(force.dtype).tiny))
     target_mass = mass + gain * (adapted.mass - mass)
     damping = damping + gain * (adapted.damping - damping)

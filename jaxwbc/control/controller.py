@@ -21,6 +21,8 @@ Discrete-time and design choices (see also `admittance`, `barriers`, `tank`):
   the previous step's mass, whose growth is bounded by what the damping dissipated.
 - The tank is charged with the work of the reading on the measured tool motion
   (`tank.port_work`), from the pose of the previous step to this one's.
+- The reading is compensated for the load's inertia in the tool's measured motion over
+  the last period (`load`), so admittance and tank see the hand's wrench.
 - Feeding back the achieved twist J_m qdot everywhere (an anti-windup) was tried and
   rejected: when a speed bound binds, the joint-space
   cost's compromise has spurious angular components, which the admittance then keeps
@@ -41,7 +43,17 @@ import jax
 import jax.numpy as jnp
 import numpy as np
 
-from jaxwbc.control import admittance, barriers, kinematics, linalg, problem, qp, tank
+from jaxwbc.control import (
+    admittance,
+    barriers,
+    kinematics,
+    linalg,
+    load,
+    oscillation,
+    problem,
+    qp,
+    tank,
+)
 from jaxwbc.control.fields import ParamGroup, group
 from jaxwbc.control.pytree import as_dtype
 from jaxwbc.control.robot import N_JOINTS, N_QDOT, N_TWIST, N_WHEELS, Robot
@@ -157,6 +169,24 @@ class Params:
 
         paper = {"qdot_weight": np.ones(N_QDOT), "safety_arm_only": True, "adaptation": "vector"}
         return cls.default(dtype, **{**paper, **overrides})
+
+    @classmethod
+    def paper_twist(cls, dtype=None, **overrides) -> Params:
+        """`paper`, with W = I read over the commands the robot takes: the base's twist
+        (v, omega) and the arm joints. A MiR is commanded by its twist, and W = I over
+        wheel speeds makes a base metre cost 1/r^2 = 256 times an arm radian, so the
+        base barely moves (1-8% of the motion) and the paper's own "only the base moves
+        at R2" cannot happen. The QP's cost is diagonal in wheel speeds, so the twist's
+        metric is taken along the forward motion: v^2 = (r^2 / 2) (w_l^2 + w_r^2) when
+        the wheels turn alike, a weight r^2 / 2 per wheel (turning is then weighted
+        r^2 / 2 per wheel rad^2 instead of the twist's 2 r^2 / L^2)."""
+        import numpy as np
+
+        from jaxwbc.control.robot import Robot
+
+        radius = float(Robot.mir100_ur10e().wheel_radius)
+        weight = np.concatenate([np.full(N_WHEELS, radius * radius / 2), np.ones(N_JOINTS)])
+        return cls.paper(dtype, **{"qdot_weight": weight, **overrides})
 
     def fixed_admittance(self) -> Params:
         """These parameters with the adaptation off (alpha_a = alpha_d = 0): M = M_f and
@@ -290,9 +320,12 @@ class State(NamedTuple):
     qdot: jax.Array  # (N_QDOT,) rad/s: the last command (wheels, then joints)
     qp: qp.Solution  # last QP solution: the warm start of the next solve
     time: jax.Array  # () s: time of the last observation
-    wrench: jax.Array  # (6,) the last reading, held over the period that follows
+    wrench: jax.Array  # (6,) the last hand wrench (reading + load inertia), held since
+    twist: jax.Array  # (6,) the tool's measured twist over the last period
     tool_position: jax.Array  # (3,) m: the tool point at the last observation, world
     tool_rotation: jax.Array  # (3, 3) R_world_tool at the last observation
+    force_lowpass: jax.Array  # (3,) N: the oscillation observer's slow part of the force
+    oscillation_power: jax.Array  # () N^2: its windowed power above the cut-off
 
 
 class Command(NamedTuple):
@@ -314,7 +347,9 @@ class Info(NamedTuple):
     tank_energy: jax.Array  # () J after the step
     tank_clipped: jax.Array  # () J cut off at T_max this step
     power: jax.Array  # () W: the port's measured power over the last period, W_k / dt
+    hand_wrench: jax.Array  # (6,) the reading with the load's inertia added back (`load`)
     energy_scale: jax.Array  # () in [0, 1]: the tank's scaling of the admittance velocity
+    oscillation_index: jax.Array  # () N: RMS of the force above the operator's bandwidth
     intention: jax.Array  # (6,) int32: +1 accelerating, -1 decelerating
     mass: jax.Array  # (6,)
     damping: jax.Array  # (6,)
@@ -345,8 +380,11 @@ def init(params: Params, robot: Robot, obs: Observation) -> State:
         qp=problem.empty_solution(_cbf_rows(obs), dtype),
         time=jnp.asarray(obs.time, dtype),
         wrench=jnp.zeros((N_TWIST,), dtype),
+        twist=jnp.zeros((N_TWIST,), dtype),
         tool_position=jnp.asarray(p_tool, dtype),
         tool_rotation=jnp.asarray(R_tool, dtype),
+        force_lowpass=jnp.asarray(obs.wrench[:3], dtype),
+        oscillation_power=jnp.zeros((), dtype),
     )
 
 
@@ -390,19 +428,30 @@ def step(
     obs, finite = _sanitise(obs)
     kin = kinematics.whole_body(robot, obs.base_pose, obs.q_arm)
     J = kin.jacobian
-
-    work = tank.port_work(
-        state.wrench, state.tool_position, state.tool_rotation, kin.p_world_tool, kin.R_world_tool
+    moved = kinematics.displacement(
+        state.tool_position, state.tool_rotation, kin.p_world_tool, kin.R_world_tool
     )
+    work = tank.port_work(state.wrench, moved)
+    measured_twist = moved / dt
+    wrench = obs.wrench + load.inertial_wrench(
+        robot, kin.R_world_tool, measured_twist, (measured_twist - state.twist) / dt
+    )
+
     energy, clipped = tank.update(params.tank, state.tank_energy, work)
 
+    lowpass, oscillation_power, oscillation_index = oscillation.observe(
+        state.force_lowpass, state.oscillation_power, wrench[:3], dt
+    )
+    calm = params.admittance.oscillation_observer & (
+        oscillation_index > params.admittance.oscillation_threshold
+    )
     adapted = admittance.advance(
-        params.admittance, state.mass, state.damping, state.velocity, obs.wrench, dt
+        params.admittance, state.mass, state.damping, state.velocity, wrench, dt, calm
     )
     velocity_a = adapted.velocity
     qdot_adm = problem.admittance_qdot(params.motion, J, velocity_a)
     scale = tank.energy_limited_scale(
-        params.tank, energy, dt * jnp.sum(obs.wrench * linalg.mm(J, qdot_adm))
+        params.tank, energy, dt * jnp.sum(wrench * linalg.mm(J, qdot_adm))
     )
     velocity_a, qdot_adm = scale * velocity_a, scale * qdot_adm
     acceleration = (velocity_a - state.velocity) / dt
@@ -419,7 +468,7 @@ def step(
     cylinders = barriers.workspace_cylinders(params.barriers, kin)
     joints = barriers.joint_limits(params.barriers, obs.q_arm)
     rows = barriers.stack(safety, cylinders, joints)
-    tank_normal, tank_lower = tank.passivity_row(params.tank, energy, obs.wrench, J, dt)
+    tank_normal, tank_lower = tank.passivity_row(params.tank, energy, wrench, J, dt)
     solution = problem.solve(
         problem.assemble(params.motion, rows, tank_normal, tank_lower, qdot_adm), state.qp
     )
@@ -440,9 +489,12 @@ def step(
         qdot=qdot,
         qp=jax.tree.map(keep, solution, state.qp),
         time=obs.time,
-        wrench=measured(obs.wrench, state.wrench),
+        wrench=measured(wrench, state.wrench),
+        twist=measured(measured_twist, state.twist),
         tool_position=measured(kin.p_world_tool, state.tool_position),
         tool_rotation=measured(kin.R_world_tool, state.tool_rotation),
+        force_lowpass=measured(lowpass, state.force_lowpass),
+        oscillation_power=measured(oscillation_power, state.oscillation_power),
     )
     fault = jnp.where(finite, 0, FAULT_NON_FINITE_OBSERVATION) | jnp.where(
         finite & (solution.status != qp.SOLVED), FAULT_QP, 0
@@ -457,7 +509,9 @@ def step(
         tank_energy=new_state.tank_energy,
         tank_clipped=jnp.where(finite, clipped, 0.0),
         power=jnp.where(finite, work / dt, 0.0),
+        hand_wrench=wrench,
         energy_scale=scale,
+        oscillation_index=oscillation_index,
         intention=adapted.intention,
         mass=adapted.mass,
         damping=adapted.damping,

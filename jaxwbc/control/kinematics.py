@@ -281,6 +281,21 @@ def smallest_eigenvalue(G: jax.Array, shift: jax.Array, iterations: int = 4) -> 
     return jnp.sum(x * mm(G, x))
 
 
+def rotation_vector(R: jax.Array) -> jax.Array:
+    """(3,) the axis-angle vector of a rotation matrix (angles below pi), smooth at 0."""
+    w = 0.5 * jnp.stack([R[2, 1] - R[1, 2], R[0, 2] - R[2, 0], R[1, 0] - R[0, 1]])
+    sin = jnp.sqrt(jnp.sum(w * w) + jnp.finfo(w.dtype).tiny)
+    cos = 0.5 * (jnp.trace(R) - 1.0)
+    angle = jnp.arctan2(sin, cos)
+    return w * jnp.where(sin > 1e-6, angle / sin, 1.0 + angle * angle / 6)
+
+
+def displacement(p_before, R_before, p_after, R_after) -> jax.Array:
+    """(6,) the tool's displacement between two poses: the translation of the tool point
+    and the rotation vector of R_after R_before^T (world frame)."""
+    return jnp.concatenate([p_after - p_before, rotation_vector(R_after @ R_before.T)])
+
+
 def damped_pinv(J: jax.Array, threshold: float | jax.Array = PINV_THRESHOLD) -> jax.Array:
     """(n, m) damped pseudo-inverse J^T (J J^T + lambda^2 I)^-1 of a wide (m, n) J.
 

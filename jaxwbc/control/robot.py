@@ -59,6 +59,10 @@ class Robot:
         plank_length: () m. Length of the plank (grasp end to far end).
         plank_half_width: () m. Radius of the capsule that wraps the plank.
         q_home: (6,) rad. Arm configuration with the plank horizontal, pointing forward.
+        load_mass: () kg. Mass of the held load (the plank), past the F/T sensor.
+        load_com_tool: (3,) m. Its centre of mass in the tool frame.
+        load_inertia_tool: (3,) kg m^2. Its principal moments about the centre of mass,
+            along the tool frame's axes (`jaxwbc.control.load` compensates the reading).
     """
 
     dh_d: jax.Array
@@ -75,6 +79,9 @@ class Robot:
     plank_length: jax.Array
     plank_half_width: jax.Array
     q_home: jax.Array
+    load_mass: jax.Array
+    load_com_tool: jax.Array
+    load_inertia_tool: jax.Array
 
     @classmethod
     def mir100_ur10e(cls, dtype=None) -> Robot:
@@ -92,6 +99,8 @@ class Robot:
         - Tool: FT300-class sensor 0.0375 m thick plus a 0.05 m clamp to the grasp point.
         - Plank: the paper's 2.5 m wooden plank, wrapped in a 0.1 m radius capsule.
         - IO-SFL offset b = 0.3 m: a typical choice of the order of half the base length.
+        - Load: the plank of the shipped MJCF, a 5 kg box 2.5 x 0.2 x 0.03 m from the
+          grasp point along the tool z axis (centre of mass at 1.25 m).
         """
         dtype = dtype or jnp.result_type(float)
         as_array = functools.partial(as_dtype, dtype=dtype)
@@ -110,6 +119,20 @@ class Robot:
             plank_length=as_array(2.5),
             plank_half_width=as_array(0.1),
             q_home=as_array(HOME_CONFIGURATION),
+            load_mass=as_array(PLANK_MASS),
+            load_com_tool=as_array([0.0, 0.0, 1.25]),
+            load_inertia_tool=as_array(box_inertia(PLANK_MASS, (0.2, 0.03, 2.5))),
+        )
+
+    def without_load(self) -> Robot:
+        """This robot holding nothing past the sensor (no inertia to compensate).
+
+        The load must be what the sensor carries: an error in its inertia larger than the
+        least rendered one (the admittance's `mass_min` and angular clamps) closes the
+        loop that `jaxwbc.control.load` removes, with the opposite sign."""
+        zero = jnp.zeros_like(self.load_mass)
+        return dataclasses.replace(
+            self, load_mass=zero, load_inertia_tool=jnp.zeros_like(self.load_inertia_tool)
         )
 
     def validate(self) -> Robot:
@@ -129,6 +152,9 @@ class Robot:
             "plank_length": (),
             "plank_half_width": (),
             "q_home": (6,),
+            "load_mass": (),
+            "load_com_tool": (3,),
+            "load_inertia_tool": (3,),
         }
         for name, shape in shapes.items():
             value = np.asarray(getattr(self, name))
@@ -140,6 +166,9 @@ class Robot:
             value = float(getattr(self, name))
             if value <= 0:
                 raise ConfigError(f"Robot.{name}", value, "must be > 0 (metres)")
+        if float(self.load_mass) < 0 or np.any(np.asarray(self.load_inertia_tool) < 0):
+            raise ConfigError("Robot.load_mass", float(self.load_mass),
+                              "the load's mass and inertia must be >= 0")  # fmt: skip
         if float(self.io_sfl_offset) == 0.0:
             raise ConfigError("Robot.io_sfl_offset", 0.0, "must be non-zero: IO-SFL needs b != 0")
         rotation = np.asarray(self.R_flange_tool, dtype=np.float64)
@@ -152,6 +181,15 @@ class Robot:
         if abs(axis_norm - 1.0) > 1e-6:
             raise ConfigError("Robot.plank_axis_tool", axis_norm, "must have unit norm")
         return self
+
+
+PLANK_MASS = 5.0  # kg: the paper's plank as the shipped MJCF models it
+
+
+def box_inertia(mass: float, size) -> list[float]:
+    """Principal moments (kg m^2) of a uniform box of full extents `size` about its centre."""
+    x, y, z = size
+    return [mass * (y * y + z * z) / 12, mass * (x * x + z * z) / 12, mass * (x * x + y * y) / 12]
 
 
 # The stretched UR arm points along -x of frame 0 at q = 0; with the mount turned by pi

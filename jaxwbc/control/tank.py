@@ -74,20 +74,10 @@ def update(params: TankParams, energy, work) -> tuple[jax.Array, jax.Array]:
     return new_energy, filled - new_energy
 
 
-def rotation_vector(R: jax.Array) -> jax.Array:
-    """(3,) the axis-angle vector of a rotation matrix (angles below pi), smooth at 0."""
-    w = 0.5 * jnp.stack([R[2, 1] - R[1, 2], R[0, 2] - R[2, 0], R[1, 0] - R[0, 1]])
-    sin = jnp.sqrt(jnp.sum(w * w) + jnp.finfo(w.dtype).tiny)
-    cos = 0.5 * (jnp.trace(R) - 1.0)
-    angle = jnp.arctan2(sin, cos)
-    return w * jnp.where(sin > 1e-6, angle / sin, 1.0 + angle * angle / 6)
-
-
-def port_work(wrench, p_before, R_before, p_after, R_after) -> jax.Array:
+def port_work(wrench, displacement) -> jax.Array:
     """J: the work of `wrench` (force, torque about the tool point), held over a period,
-    on the tool's measured displacement from (p_before, R_before) to (p_after, R_after)."""
-    rotation = rotation_vector(R_after @ R_before.T)
-    return jnp.sum(wrench[:3] * (p_after - p_before)) + jnp.sum(wrench[3:] * rotation)
+    on the tool's measured `displacement` over it (`kinematics.displacement`)."""
+    return jnp.sum(wrench * displacement)
 
 
 def energy_limited_scale(params: TankParams, energy, predicted_work) -> jax.Array:

@@ -23,7 +23,7 @@ def add_parser(add_command) -> None:
                         help="a parameter file to compare too (repeatable)")  # fmt: skip
     parser.add_argument("--plant", default=None, choices=("kinematic", "mjx"),
                         help="override the spec's plant (none: the spec's)")  # fmt: skip
-    parser.add_argument("--preset", default=None, choices=("default", "paper"),
+    parser.add_argument("--preset", default=None, choices=("default", "paper", "paper_twist"),
                         help="override the spec's preset (none: the spec's)")  # fmt: skip
     parser.add_argument("--draws", type=int, default=None, metavar="N",
                         help="override the spec's operator draws per scenario")  # fmt: skip

@@ -11,6 +11,8 @@ M = M_f, D = D_f throughout), `variable` (the preset itself) and one per paramet
                   "ci_low", "ci_high"}, "ratios": {controller: {...}}, "n"}}}: the ratio is
                   variable mean / fixed mean over the paired draws (`bootstrap`), and
                   "ratios" has one entry per controller other than fixed
+    stability.json {scenario: {controller: ...}}: the draws that oscillate (`stability`),
+                  the energy audit's worst margin and failures, the worst effort ratio
     report.md     the same as a table
     figures/      the force distribution over time per controller (the paper's Fig.
                   effort_confront), for an impulse scenario the speed traces, and the
@@ -20,7 +22,8 @@ M = M_f, D = D_f throughout), `variable` (the preset itself) and one per paramet
 
 Spec (TOML; every key optional):
 
-    preset = "default"          # or "paper": Params.paper() (W = I, arm-only row, vector law)
+    preset = "default"          # or "paper": Params.paper() (W = I, arm-only row, vector law),
+                                # or "paper_twist": Params.paper_twist() (W = I over (v, omega))
     plant = "kinematic"         # or "mjx"
     draws = 100
     seed = 0
@@ -46,7 +49,7 @@ from jaxwbc import files, params_file, provenance, tables
 from jaxwbc.errors import ConfigError
 from jaxwbc.evaluate.bootstrap import paired_ratio
 
-PRESETS = ("default", "paper")
+PRESETS = ("default", "paper", "paper_twist")
 DEFAULT_SPEC = """
 # The default evaluation: corridor and shuttle with the goal-directed operator, and the
 # impulse test, on the kinematic plant.
@@ -115,7 +118,9 @@ def controllers(preset: str, params_files=(), dtype=None) -> dict:
     """{name: Params}: fixed, variable, and one per parameter file (validated)."""
     from jaxwbc.control.controller import Params
 
-    base = Params.paper(dtype) if preset == "paper" else Params.default(dtype)
+    base = {"default": Params.default, "paper": Params.paper, "paper_twist": Params.paper_twist}[
+        preset
+    ](dtype)
     found = {"fixed": base.fixed_admittance(), "variable": base}
     for path in params_files:
         name = Path(path).stem
@@ -196,7 +201,7 @@ def evaluate_controllers(spec: dict, out: str | Path, named: dict, *, progress=T
                       controllers=list(named), devices=len(jax.devices()))  # fmt: skip
     plant = make_plant(spec["plant"])
     root = jax.random.key(spec["seed"])
-    report, rows, traces = {}, [], {}
+    report, rows, traces, stability = {}, [], {}, {}
     for s, scenario in enumerate(scenarios):
         began = time.perf_counter()
         keys = jax.random.split(jax.random.fold_in(root, s), spec["draws"])
@@ -208,14 +213,20 @@ def evaluate_controllers(spec: dict, out: str | Path, named: dict, *, progress=T
                 rows.append({"scenario": scenario.name, "draw": d, "controller": name,
                              **{m: float(v[c, d]) for m, v in columns.items()}})  # fmt: skip
         traces[scenario.name] = (scenario, force, speed)
+        stability[scenario.name] = stability_report(columns, list(named))
         if progress:
             e = report[scenario.name]["effort_impulse"]["ratio"]
             print(f"{scenario.name}: {spec['draws']} draws x {len(named)} controllers in "
                   f"{time.perf_counter() - began:.0f} s; effort impulse vs fixed "
                   f"{e['point']:.3f} [{e['ci_low']:.3f}, {e['ci_high']:.3f}]")  # fmt: skip
+            for name, entry in stability[scenario.name].items():
+                print(f"  {name}: {entry['oscillating']} of {entry['draws']} draws oscillate, "
+                      f"{entry['audit_failures']} fail the energy audit (worst margin "
+                      f"{entry['audit_margin_min']:.4f} J)")  # fmt: skip
     _write_pairs(out / "pairs.csv", rows)
     files.atomic_write(out / "report.json", json.dumps(report, indent=1, default=_number))
-    files.atomic_write(out / "report.md", markdown(report, spec))
+    files.atomic_write(out / "stability.json", json.dumps(stability, indent=1, default=_number))
+    files.atomic_write(out / "report.md", markdown(report, spec, stability))
     from jaxwbc.evaluate import plots
 
     plots.write_all(out / "figures", traces, list(named))
@@ -233,6 +244,41 @@ def evaluate_controllers(spec: dict, out: str | Path, named: dict, *, progress=T
                   f"{time.perf_counter() - began:.0f} s; ratios "
                   + ", ".join(f"{r:.3f}" for r in result["ratio"]))  # fmt: skip
     return report
+
+
+OSCILLATION_SECONDS = 1.0
+"""A draw oscillates when the oscillation index stays above its threshold this long..."""
+EFFORT_BLOWUP = 2.0
+"""... or when its effort impulse is more than this many times the fixed admittance's."""
+AUDIT_TOLERANCE = 0.05
+"""J: the energy audit's slack for the discretisation of the tank's rotation work and,
+on MJX, the plank's kinetic energy between the hand and the sensor (`sim.metrics`)."""
+
+
+def stability_report(columns: dict, names: list[str]) -> dict:
+    """{controller: counts and worst cases} of one scenario's paired draws."""
+    fixed = names.index("fixed")
+    effort = columns["effort_impulse"]
+    result = {}
+    for c, name in enumerate(names):
+        ratio = effort[c] / effort[fixed]
+        sustained = columns["oscillation_time"][c] > OSCILLATION_SECONDS
+        blowup = ratio > EFFORT_BLOWUP
+        margin = columns["passivity_margin"][c]
+        worst = int(np.argmax(ratio))
+        result[name] = {
+            "draws": int(effort.shape[1]),
+            "oscillating": int(np.sum(sustained | blowup)),
+            "sustained_oscillation": int(np.sum(sustained)),
+            "effort_blowup": int(np.sum(blowup)),
+            "oscillating_draws": [int(d) for d in np.flatnonzero(sustained | blowup)],
+            "audit_failures": int(np.sum(margin < -AUDIT_TOLERANCE)),
+            "audit_margin_min": float(np.min(margin)),
+            "oscillation_index_max": float(np.max(columns["oscillation_index_max"][c])),
+            "worst_effort_ratio": float(ratio[worst]),
+            "worst_effort_draw": worst,
+        }
+    return result
 
 
 def _scenario_report(columns: dict, names: list[str], spec: dict) -> dict:
@@ -277,11 +323,12 @@ REPORTED = (
     "effort_impulse", "effort_mean", "effort_sq_impulse", "effort_p95", "effort_max",
     "braking_impulse", "positive_work", "time_above_15", "time_above_20", "completion_time",
     "overshoot_max", "settling_time_mean", "jerk_rms", "peak_speed", "stopping_time",
-    "stopping_distance", "tank_min", "distance_min", "qp_faults",
+    "stopping_distance", "tank_min", "distance_min", "qp_faults", "energy_taken",
+    "energy_given", "passivity_margin", "oscillation_index_max", "oscillation_time",
 )  # fmt: skip
 
 
-def markdown(report: dict, spec: dict) -> str:
+def markdown(report: dict, spec: dict, stability: dict | None = None) -> str:
     """The report as Markdown tables, one per scenario."""
     lines = [f"Preset `{spec['preset']}`, {spec['plant']} plant, {spec['draws']} operator "
              f"draws per scenario (the same draws for every controller); ratio = mean / fixed "
@@ -301,6 +348,23 @@ def markdown(report: dict, spec: dict) -> str:
             ratios = " | ".join(_ratio_cell(entry["ratios"][n]) for n in compared)
             lines.append(f"| {metric} | {means} | {ratios} | {entry['n']} |")
         lines.append("")
+        if stability and scenario in stability:
+            lines += [
+                f"Stability: a draw oscillates when the oscillation index stays above its "
+                f"threshold for more than {OSCILLATION_SECONDS:g} s or its effort impulse "
+                f"exceeds {EFFORT_BLOWUP:g}x the fixed admittance's; the audit fails when "
+                f"taken + T(0) - T(t) - given < -{AUDIT_TOLERANCE:g} J.", "",
+                "| controller | oscillating draws | audit failures | worst audit margin (J) "
+                "| worst effort ratio (draw) |",
+                "|---|---:|---:|---:|---:|",
+            ]  # fmt: skip
+            for name, entry in stability[scenario].items():
+                lines.append(
+                    f"| {name} | {entry['oscillating']} / {entry['draws']} | "
+                    f"{entry['audit_failures']} | {entry['audit_margin_min']:.4f} | "
+                    f"{entry['worst_effort_ratio']:.3f} ({entry['worst_effort_draw']}) |"
+                )
+            lines.append("")
     return "\n".join(lines)
 
 

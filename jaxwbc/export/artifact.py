@@ -89,6 +89,7 @@ _INFO_DOC = {
     "tank_clipped": ("J", "energy cut off at T_max this step"),
     "power": ("W", "the port's measured power over the last period"),
     "energy_scale": ("", "the tank's scaling of the admittance velocity, in [0, 1]"),
+    "oscillation_index": ("N", "RMS of the sensed force above 5 Hz, 0.5 s window"),
     "intention": ("", "+1 accelerating, -1 decelerating, per task axis"),
     "mass": ("kg, kg m^2", "per task axis"),
     "damping": ("N s/m, N m s/rad", "per task axis"),
@@ -109,6 +110,8 @@ _STATE_DOC = {
     "wrench": ("N (0:3), N m (3:6)", "the last reading, world, torque about the tool point"),
     "tool_position": ("m", "world: the tool point at the last reading"),
     "tool_rotation": ("", "R_world_tool at the last reading, row-major"),
+    "force_lowpass": ("N", "world: the oscillation observer's low-passed force"),
+    "oscillation_power": ("N^2", "the observer's windowed power above its cut-off"),
 }
 
 

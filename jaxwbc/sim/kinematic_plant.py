@@ -1,9 +1,10 @@
 """The kinematic plant: the paper's assumption of perfect velocity tracking.
 
 Joints integrate q += dt qdot, the base moves on the exact unicycle arc, and the plank
-is rigid and massless for the sensor, so the reading is the hand force transported to
-the tool, (F_h, (p_end - p_tool) x F_h), with no delay. It implements
-`jaxwbc.sim.plant.Plant`.
+is rigid, so the reading is the hand force transported to the tool, (F_h, (p_end -
+p_tool) x F_h), less the wrench the plank's inertia takes in the commanded motion
+(`jaxwbc.control.load`, the robot's `load_*`: a step of the command is an acceleration
+spread over the period), with no delay. It implements `jaxwbc.sim.plant.Plant`.
 """
 
 from __future__ import annotations
@@ -14,8 +15,8 @@ from typing import NamedTuple
 import jax
 import jax.numpy as jnp
 
-from jaxwbc.control import kinematics
-from jaxwbc.control.robot import N_QDOT, Robot
+from jaxwbc.control import kinematics, linalg, load
+from jaxwbc.control.robot import N_QDOT, N_TWIST, Robot
 from jaxwbc.sim.plant import Sense, transported_wrench
 
 
@@ -30,6 +31,8 @@ class KinematicState(NamedTuple):
     base_pose: jax.Array  # (3,)
     q_arm: jax.Array  # (N_JOINTS,)
     qdot: jax.Array  # (N_QDOT,) last applied command
+    twist: jax.Array  # (N_TWIST,) the tool's twist under it
+    twist_rate: jax.Array  # (N_TWIST,) its change from the previous one, per second
 
 
 @jax.tree_util.register_dataclass
@@ -40,7 +43,9 @@ class KinematicPlant:
     robot: Robot
 
     def init(self, base_pose, q_arm) -> KinematicState:
-        return KinematicState(base_pose, q_arm, jnp.zeros((N_QDOT,), base_pose.dtype))
+        dtype = base_pose.dtype
+        zeros = jnp.zeros((N_TWIST,), dtype)
+        return KinematicState(base_pose, q_arm, jnp.zeros((N_QDOT,), dtype), zeros, zeros)
 
     def observe(self, state: KinematicState) -> Sense:
         kin, offset = far_end(self.robot, state.base_pose, state.q_arm)
@@ -55,16 +60,20 @@ class KinematicPlant:
         )
 
     def wrench(self, state, sense: Sense, hand_force) -> jax.Array:
-        del state
-        return transported_wrench(sense.p_tool, sense.p_end, hand_force)
+        R_world_tool = kinematics.tool_pose(self.robot, state.base_pose, state.q_arm)[1]
+        inertial = load.inertial_wrench(self.robot, R_world_tool, state.twist, state.twist_rate)
+        return transported_wrench(sense.p_tool, sense.p_end, hand_force) - inertial
 
     def step(self, state: KinematicState, command, hand_force, dt) -> KinematicState:
         del hand_force
         qdot = jnp.concatenate([command.wheel_speeds, command.joint_speeds])
+        twist = linalg.mm(kinematics.jacobian(self.robot, state.base_pose, state.q_arm), qdot)
         return KinematicState(
             base_pose=kinematics.integrate_base(
                 self.robot, state.base_pose, command.wheel_speeds, dt
             ),
             q_arm=state.q_arm + dt * command.joint_speeds,
             qdot=qdot,
+            twist=twist,
+            twist_rate=(twist - state.twist) / dt,
         )

@@ -8,6 +8,20 @@ The 95th percentile of |F_h| comes from a fixed histogram (`FORCE_BINS` bins of
 `FORCE_BIN_WIDTH` N, the last one open-ended), interpolated linearly inside the bin:
 exact to the bin width (0.25 N) up to 128 N, but piecewise constant in the parameters
 (its gradient is zero: tune on `effort_mean` or `effort_impulse`, which are smooth).
+
+The energy audit, at the operator's hand: the work of the hand force, held over each
+control period, on the far end's displacement over it (exact for a held force), split
+into what the robot takes from the hand (`energy_taken`) and what it gives back
+(`energy_given`). The robot is passive at that port when what it gives out is at most
+what it took plus what its tank started with and no longer holds:
+`passivity_margin` = taken + T(0) - T(t) - given >= 0 (see `jaxwbc.control.tank`). On a
+rigid plank and a plant that tracks, the margin is the energy the tank cut off at T_max
+plus the discretisation of the tank's rotation work; on MJX it also holds the plank's
+kinetic energy, which sits between the hand and the sensor.
+
+The oscillation index is the controller's own observer (`jaxwbc.control.oscillation`):
+`oscillation_time` is the longest stretch with it above `DETECTION_THRESHOLD`, the same for
+every controller.
 """
 
 from __future__ import annotations
@@ -17,6 +31,7 @@ from typing import NamedTuple
 import jax
 import jax.numpy as jnp
 
+from jaxwbc.control import oscillation
 from jaxwbc.control.controller import Command, Info
 from jaxwbc.control.robot import N_JOINTS, N_WHEELS
 from jaxwbc.sim import operator as operator_lib
@@ -63,6 +78,11 @@ class Metrics(NamedTuple):
     wheel_speed_peak: jax.Array  # (N_WHEELS,) rad/s: max |commanded wheel speed|
     jerk_rms: jax.Array  # m/s^3: RMS jerk of the plank's far end (the operator's hand)
     qp_faults: jax.Array  # () int32: control steps with Info.fault != 0
+    energy_taken: jax.Array  # J: work of the hand on the robot, periods where it is > 0
+    energy_given: jax.Array  # J: work of the robot on the hand, periods where it is > 0
+    passivity_margin: jax.Array  # J: taken + T(0) - T(t) - given (>= 0: passive)
+    oscillation_index_max: jax.Array  # N: largest oscillation index
+    oscillation_time: jax.Array  # s: longest stretch with the index above its threshold
 
 
 class Accumulators(NamedTuple):
@@ -97,10 +117,19 @@ class Accumulators(NamedTuple):
     v_prev: jax.Array  # (3,) m/s: far-end velocity at the last step
     a_prev: jax.Array  # (3,) m/s^2
     faults: jax.Array  # () int32
+    hand_force: jax.Array  # (3,) N: the force held over the period that ends now
+    hand_position: jax.Array  # (3,) m: the far end where that period began
+    taken: jax.Array  # () J
+    given: jax.Array  # () J
+    tank_start: jax.Array  # () J
+    tank_last: jax.Array  # () J
+    oscillation_max: jax.Array  # () N
+    oscillation_run: jax.Array  # () int32 steps above the threshold, to now
+    oscillation_longest: jax.Array  # () int32 steps
 
 
-def initial(sense: Sense, n_stops: int) -> Accumulators:
-    """The accumulators before the first step."""
+def initial(sense: Sense, n_stops: int, tank_energy: jax.Array) -> Accumulators:
+    """The accumulators before the first step (`tank_energy`: the controller's T(0))."""
     dtype = sense.p_end.dtype
     zero = jnp.zeros((), dtype)
     never = jnp.full((n_stops,), jnp.inf, dtype)
@@ -134,6 +163,15 @@ def initial(sense: Sense, n_stops: int) -> Accumulators:
         v_prev=sense.v_end,
         a_prev=jnp.zeros((3,), dtype),
         faults=jnp.zeros((), jnp.int32),
+        hand_force=jnp.zeros((3,), dtype),
+        hand_position=sense.p_end,
+        taken=zero,
+        given=zero,
+        tank_start=jnp.asarray(tank_energy, dtype),
+        tank_last=jnp.asarray(tank_energy, dtype),
+        oscillation_max=zero,
+        oscillation_run=jnp.zeros((), jnp.int32),
+        oscillation_longest=jnp.zeros((), jnp.int32),
     )
 
 
@@ -200,6 +238,9 @@ def accumulate(
     acceleration = (sense.v_end - acc.v_prev) / dt
     jerk = (acceleration - acc.a_prev) / dt
     warm = step >= 2  # jerk needs two earlier velocities
+    hand_work = acc.hand_force @ (sense.p_end - acc.hand_position)
+    oscillating = info.oscillation_index > oscillation.DETECTION_THRESHOLD
+    run = jnp.where(oscillating, acc.oscillation_run + 1, 0)
     return Accumulators(
         force_sum=acc.force_sum + magnitude,
         force_sq_sum=acc.force_sq_sum + force @ force,
@@ -231,6 +272,15 @@ def accumulate(
         v_prev=sense.v_end,
         a_prev=acceleration,
         faults=acc.faults + (info.fault != 0).astype(jnp.int32),
+        hand_force=force,
+        hand_position=sense.p_end,
+        taken=acc.taken + jnp.maximum(hand_work, 0.0),
+        given=acc.given + jnp.maximum(-hand_work, 0.0),
+        tank_start=acc.tank_start,
+        tank_last=info.tank_energy,
+        oscillation_max=jnp.maximum(acc.oscillation_max, info.oscillation_index),
+        oscillation_run=run,
+        oscillation_longest=jnp.maximum(acc.oscillation_longest, run),
     )
 
 
@@ -287,4 +337,9 @@ def summarise(acc: Accumulators, steps: jax.Array, dt: float, goal_tolerance) ->
         wheel_speed_peak=acc.wheel_peak,
         jerk_rms=jnp.sqrt(acc.jerk_sq_sum / jnp.maximum(count - 2, 1.0)),
         qp_faults=acc.faults,
+        energy_taken=acc.taken,
+        energy_given=acc.given,
+        passivity_margin=acc.taken + acc.tank_start - acc.tank_last - acc.given,
+        oscillation_index_max=acc.oscillation_max,
+        oscillation_time=acc.oscillation_longest.astype(dtype) * dt,
     )

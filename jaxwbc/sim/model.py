@@ -26,7 +26,7 @@ import math
 
 import numpy as np
 
-from jaxwbc.control.robot import Robot
+from jaxwbc.control.robot import PLANK_MASS, Robot
 
 ASSET = "mir100_ur10e.xml"
 
@@ -54,7 +54,6 @@ ARM_SERVO_GAIN = (2000.0, 2000.0, 1000.0, 300.0, 300.0, 100.0)
 BASE_MASS = 67.0
 BASE_HALF_EXTENTS = (0.445, 0.29, 0.176)
 BASE_SERVO_GAIN = 5000.0
-PLANK_MASS = 5.0
 PLANK_THICKNESS = 0.03
 JOINT_NAMES = ("shoulder_pan", "shoulder_lift", "elbow", "wrist_1", "wrist_2", "wrist_3")
 BASE_JOINT_NAMES = ("base_x", "base_y", "base_yaw")

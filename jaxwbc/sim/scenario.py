@@ -56,7 +56,7 @@ from jaxwbc.control.robot import N_JOINTS
 from jaxwbc.errors import ConfigError
 from jaxwbc.sim import operator as operator_lib
 
-BUILTIN = ("corridor", "obstacle", "outreach", "straight", "shuttle", "impulse")
+BUILTIN = ("corridor", "obstacle", "outreach", "straight", "shuttle", "impulse", "stress")
 MAX_OBSTACLES = 4
 PHYSICS_TIMESTEP = 0.002  # s: the shipped model's timestep
 
