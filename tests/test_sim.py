@@ -25,7 +25,7 @@ from jaxwbc.sim.plant import transported_wrench
 
 ROOT = Path(__file__).resolve().parents[1]
 ROBOT = jaxwbc.Robot.mir100_ur10e()
-KINEMATIC = KinematicPlant(ROBOT)
+KINEMATIC = KinematicPlant(ROBOT.without_load())  # the paper's massless plank
 
 _rollout = jax.jit(loop.rollout)
 _rollout_batch = jax.jit(jax.vmap(loop.rollout, in_axes=(None, 0, None)))

@@ -163,3 +163,83 @@ def test_the_operators_that_cycled_now_need_less_effort_than_with_the_fixed_admi
     jerk_fixed, jerk_variable = np.asarray(metrics.jerk_rms)
     assert np.all(jerk_variable < 3 * jerk_fixed)
     assert np.all(np.asarray(metrics.tank_min)[1] > eps + 1e-3)
+
+
+# --- the real port on MJX: the plank's inertia in the reading -------------------------
+
+REST = """
+name = "rest"
+duration = 2.0
+log_every = 1
+[operator]
+model = "impulse"
+impulse_force = [0.0, 0.0, 0.0]
+waypoints = [[3.45, 0.0]]
+"""
+
+
+@pytest.mark.parametrize("presets", [("default",), ("paper", "paper_twist")])
+def test_at_rest_on_mjx_every_preset_reads_nothing_and_the_tank_holds(presets):
+    """No hand force, the robot at rest on MJX: the reading (which carries the plank's
+    5 kg, 10.4 kg m^2 about the grasp) stays below 1 N RMS and the tank neither fills
+    nor drains. Before the load's inertia was compensated, `paper` read a sign-flipping
+    force growing to 354 N and its tank filled by 5 J from nothing."""
+    from jaxwbc.sim import scenario as scenario_lib
+    from jaxwbc.sim.loop import rollout
+    from jaxwbc.sim.plant import make_plant
+
+    scenario = scenario_lib.loads(REST)
+    plant = make_plant("mjx")
+    stacked = jax.tree.map(
+        lambda *x: jnp.stack(x), *(getattr(jaxwbc.Params, name)() for name in presets)
+    )
+    _, log = jax.jit(jax.vmap(lambda p: rollout(scenario, p, plant)))(stacked)
+    wrench = np.asarray(log.wrench)
+    force_rms = np.sqrt(np.mean(np.sum(wrench[..., :3] ** 2, axis=-1), axis=-1))
+    assert np.all(force_rms < 1.0), dict(zip(presets, force_rms, strict=True))
+    tank = np.asarray(log.tank_energy)
+    np.testing.assert_allclose(tank, float(PARAMS.tank.energy_init), rtol=0, atol=1e-6)
+
+
+# --- the stress scenario and the benefit -----------------------------------------------
+
+
+@pytest.fixture(scope="module")
+def stress_draws():
+    from jaxwbc.evaluate.run import simulate
+    from jaxwbc.sim import scenario as scenario_lib
+    from jaxwbc.sim.plant import make_plant
+
+    scenario = scenario_lib.load("stress")
+    keys = jax.random.split(jax.random.key(7), 6)
+    named = {"fixed": PARAMS.fixed_admittance(), "variable": PARAMS}
+    metrics, _, _ = simulate(scenario, make_plant("kinematic"), named, keys)
+    return metrics
+
+
+def test_on_the_stress_scenario_every_draw_passes_the_energy_audit(stress_draws):
+    from jaxwbc.evaluate.run import AUDIT_TOLERANCE
+
+    margin = np.asarray(stress_draws.passivity_margin)
+    assert np.all(margin >= -AUDIT_TOLERANCE), margin
+    # the operator drives the load: the robot takes more from the hand than it gives
+    assert np.all(np.asarray(stress_draws.energy_taken) > np.asarray(stress_draws.energy_given))
+
+
+def test_on_the_stress_scenario_the_variable_admittance_does_not_oscillate(stress_draws):
+    from jaxwbc.evaluate.run import EFFORT_BLOWUP, OSCILLATION_SECONDS
+
+    fixed, variable = np.asarray(stress_draws.effort_impulse)
+    assert np.all(variable < EFFORT_BLOWUP * fixed)
+    assert np.all(np.asarray(stress_draws.oscillation_time)[1] <= OSCILLATION_SECONDS)
+
+
+def test_after_the_impulse_the_variable_admittance_stops_the_load_sooner():
+    from jaxwbc.sim import scenario as scenario_lib
+    from jaxwbc.sim.loop import rollout
+
+    scenario = scenario_lib.load("impulse")
+    both = jax.tree.map(lambda *x: jnp.stack(x), PARAMS.fixed_admittance(), PARAMS)
+    metrics, _ = jax.jit(jax.vmap(lambda p: rollout(scenario, p)))(both)
+    fixed, variable = np.asarray(metrics.stopping_distance)
+    assert variable < 0.9 * fixed

@@ -146,6 +146,10 @@ class AdmittanceParams(ParamGroup):
         False, "return the law to M_f, D_f while the oscillation index is above its "
         "threshold (control.oscillation; off by default: measured, it made things worse)",
     )  # fmt: skip
+    load_compensation: bool = flag(
+        False, "add the load's inertia in the commanded motion back to the reading "
+        "(control.load; Robot.load_*)",
+    )  # fmt: skip
     adaptation: str = flag(
         "per_axis", "per_axis: each task axis its own intention and |xdd_i|; vector: the "
         "paper's printed law, one intention from xdd . xd and |xdd| on every axis",

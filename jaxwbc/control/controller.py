@@ -21,8 +21,8 @@ Discrete-time and design choices (see also `admittance`, `barriers`, `tank`):
   the previous step's mass, whose growth is bounded by what the damping dissipated.
 - The tank is charged with the work of the reading on the measured tool motion
   (`tank.port_work`), from the pose of the previous step to this one's.
-- The reading is compensated for the load's inertia in the tool's measured motion over
-  the last period (`load`), so admittance and tank see the hand's wrench.
+- With `load_compensation` the reading is compensated for the load's inertia in the last
+  command's motion, as far as the measured motion followed it (`load`).
 - Feeding back the achieved twist J_m qdot everywhere (an anti-windup) was tried and
   rejected: when a speed bound binds, the joint-space
   cost's compromise has spurious angular components, which the admittance then keeps
@@ -164,10 +164,16 @@ class Params:
         """The paper read literally: the plain J_m^+ (W = I, so the arm leads until it
         reaches R2 and then only the base moves, as in the paper's Fig. h_cyl2), the
         arm-only safety row, and the adaptation law as printed (`adaptation="vector"`).
-        Everything else as `default`; keyword arguments override."""
+        One departure: the load's inertia is compensated (`load_compensation`), without
+        which this preset cannot stand still on MJX (its arm-led motion closes the loop
+        of `jaxwbc.control.load` through the stiff arm servos: 354 N at rest). Everything
+        else as `default`; keyword arguments override."""
         import numpy as np
 
-        paper = {"qdot_weight": np.ones(N_QDOT), "safety_arm_only": True, "adaptation": "vector"}
+        paper = {
+            "qdot_weight": np.ones(N_QDOT), "safety_arm_only": True, "adaptation": "vector",
+            "load_compensation": True,
+        }  # fmt: skip
         return cls.default(dtype, **{**paper, **overrides})
 
     @classmethod
@@ -321,7 +327,8 @@ class State(NamedTuple):
     qp: qp.Solution  # last QP solution: the warm start of the next solve
     time: jax.Array  # () s: time of the last observation
     wrench: jax.Array  # (6,) the last hand wrench (reading + load inertia), held since
-    twist: jax.Array  # (6,) the tool's measured twist over the last period
+    twist: jax.Array  # (6,) the last command's tool twist, J_m qdot
+    twist_rate: jax.Array  # (6,) its change from the one before, per second
     tool_position: jax.Array  # (3,) m: the tool point at the last observation, world
     tool_rotation: jax.Array  # (3, 3) R_world_tool at the last observation
     force_lowpass: jax.Array  # (3,) N: the oscillation observer's slow part of the force
@@ -381,6 +388,7 @@ def init(params: Params, robot: Robot, obs: Observation) -> State:
         time=jnp.asarray(obs.time, dtype),
         wrench=jnp.zeros((N_TWIST,), dtype),
         twist=jnp.zeros((N_TWIST,), dtype),
+        twist_rate=jnp.zeros((N_TWIST,), dtype),
         tool_position=jnp.asarray(p_tool, dtype),
         tool_rotation=jnp.asarray(R_tool, dtype),
         force_lowpass=jnp.asarray(obs.wrench[:3], dtype),
@@ -432,10 +440,11 @@ def step(
         state.tool_position, state.tool_rotation, kin.p_world_tool, kin.R_world_tool
     )
     work = tank.port_work(state.wrench, moved)
-    measured_twist = moved / dt
-    wrench = obs.wrench + load.inertial_wrench(
-        robot, kin.R_world_tool, measured_twist, (measured_twist - state.twist) / dt
-    )
+    wrench = obs.wrench
+    if params.admittance.load_compensation:  # static
+        wrench = wrench + load.tracked_share(moved, state.twist * dt) * load.inertial_wrench(
+            robot, kin.R_world_tool, state.twist, state.twist_rate
+        )
 
     energy, clipped = tank.update(params.tank, state.tank_energy, work)
 
@@ -475,6 +484,7 @@ def step(
 
     healthy = finite & (solution.status == qp.SOLVED)
     qdot = jnp.where(healthy, solution.x[:N_QDOT], 0.0)
+    twist = linalg.mm(J, qdot)
 
     keep = lambda new, old: jnp.where(healthy, new, old)  # noqa: E731
     # The port's work happened whatever the solver did; only a reading that is not
@@ -490,7 +500,8 @@ def step(
         qp=jax.tree.map(keep, solution, state.qp),
         time=obs.time,
         wrench=measured(wrench, state.wrench),
-        twist=measured(measured_twist, state.twist),
+        twist=twist,
+        twist_rate=(twist - state.twist) / dt,
         tool_position=measured(kin.p_world_tool, state.tool_position),
         tool_rotation=measured(kin.R_world_tool, state.tool_rotation),
         force_lowpass=measured(lowpass, state.force_lowpass),

@@ -13,13 +13,18 @@ m^2 against the paper's 5 kg plank, 10.4 kg m^2 about the grasp) and reads that 
 one period late closes a loop of gain m / M > 1 through the servos: measured on MJX,
 `Params.paper()` at rest with no hand force read a reading that flipped sign every step,
 growing to 354 N, and the tank filled by 5 J from nothing. The controller adds back the
-inertial wrench of the tool's *measured* motion over the last period (`Robot.load_*`:
-the plank's mass, centre of mass and inertia; the twist from the last two poses, its
-rate from the last three), so that it reads the hand's wrench; the kinematic plant puts
-the same term in its reading, from the motion it carries out. The measured motion and
-not the commanded one: a compensation of the commanded acceleration is a positive
-feedback of gain m / M wherever the robot does not follow (blocked, saturated), which
-the measured one cannot be.
+inertial wrench of the motion it commanded one period earlier (`Robot.load_*`: the
+plank's mass, centre of mass and inertia; the command's twist and its change), which the
+servos carry out within the period, so that it reads the hand's wrench; the kinematic
+plant puts the same term in its reading, from the motion it carries out. Two choices,
+both measured:
+- The commanded motion, not the measured one: the measured acceleration is a second
+  difference of poses, and on the real-time loop's simulated robot (sensor ages and
+  period jitter of milliseconds) its noise made the reading exceed the watchdog's 80 N.
+- Scaled by the share of the command the measured motion shows (`tracked_share`, in
+  [0, 1]): compensating a motion that did not happen (the robot blocked, or the drives
+  saturated) would be a positive feedback of gain m / M; with the share, a robot that
+  does not move gets no compensation.
 """
 
 from __future__ import annotations
@@ -50,3 +55,12 @@ def inertial_wrench(robot: Robot, R_world_tool, twist, twist_rate) -> jax.Array:
         + mass * jnp.cross(com, acceleration)
     )
     return jnp.concatenate([force, torque])
+
+
+def tracked_share(moved: jax.Array, commanded: jax.Array) -> jax.Array:
+    """() in [0, 1]: how much of the `commanded` displacement (6,) the `moved` one shows,
+    the projection of one on the other (0 when nothing was commanded)."""
+    norm = jnp.sum(commanded * commanded)
+    tiny = jnp.finfo(commanded.dtype).tiny
+    share = jnp.sum(moved * commanded) / jnp.maximum(norm, tiny)
+    return jnp.where(norm > tiny, jnp.clip(share, 0.0, 1.0), 0.0)

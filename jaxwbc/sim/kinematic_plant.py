@@ -2,9 +2,11 @@
 
 Joints integrate q += dt qdot, the base moves on the exact unicycle arc, and the plank
 is rigid, so the reading is the hand force transported to the tool, (F_h, (p_end -
-p_tool) x F_h), less the wrench the plank's inertia takes in the commanded motion
-(`jaxwbc.control.load`, the robot's `load_*`: a step of the command is an acceleration
-spread over the period), with no delay. It implements `jaxwbc.sim.plant.Plant`.
+p_tool) x F_h), with no delay, less the wrench the inertia of the robot's declared load
+takes in the commanded motion (`jaxwbc.control.load`; a step of the command is an
+acceleration spread over the period). `make_plant("kinematic")` declares none: the
+paper's massless plank, the reading is the hand force exactly. It implements
+`jaxwbc.sim.plant.Plant`.
 """
 
 from __future__ import annotations

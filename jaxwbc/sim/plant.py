@@ -85,11 +85,12 @@ def make_plant(plant: str | Plant = DEFAULT_PLANT, robot: Robot | None = None) -
         if not isinstance(plant, Plant):
             raise ConfigError("plant", type(plant).__name__, f"a Plant or one of {PLANTS}")
         return plant
-    robot = robot if robot is not None else Robot.mir100_ur10e()
     if plant == "kinematic":
         from jaxwbc.sim.kinematic_plant import KinematicPlant
 
-        return KinematicPlant(robot)
+        # the paper's assumption by default: the sensor reads the hand force exactly
+        return KinematicPlant(robot if robot is not None else Robot.mir100_ur10e().without_load())
+    robot = robot if robot is not None else Robot.mir100_ur10e()
     if plant == "mjx":
         from jaxwbc.sim.mjx_plant import MjxPlant
 
