@@ -57,13 +57,15 @@ def run(args: argparse.Namespace) -> int:
 
     import jaxwbc
     from jaxwbc import files
+    from jaxwbc.control.oscillation import DETECTION_THRESHOLD
+    from jaxwbc.evaluate.run import AUDIT_TOLERANCE
     from jaxwbc.sim import loop
     from jaxwbc.sim import scenario as scenario_lib
     from jaxwbc.sim.plant import make_plant
 
     scenario = scenario_lib.load(args.scenario)
-    robot = jaxwbc.Robot.mir100_ur10e()
-    plant = make_plant(args.plant, robot)
+    plant = make_plant(args.plant)
+    robot = plant.robot
     params = jaxwbc.Params.default()
     fixed = params.fixed_admittance()
     batch = jax.tree.map(lambda a, b: jnp.stack([a, b]), params, fixed)
@@ -103,6 +105,13 @@ def run(args: argparse.Namespace) -> int:
     _print_table(table)
     effort = table["variable"]["effort_mean"] / table["fixed"]["effort_mean"]
     print(f"effort ratio variable / fixed (mean |F_h|): {effort:.4f}   ({elapsed:.1f} s)")
+    for label in LABELS:
+        row = table[label]
+        verdict = "passive" if row["passivity_margin"] >= -AUDIT_TOLERANCE else "NOT passive"
+        print(f"energy audit, {label}: took {row['energy_taken']:.3f} J from the hand, gave "
+              f"{row['energy_given']:.3f} J, margin {row['passivity_margin']:.3f} J ({verdict}); "
+              f"oscillation index above {DETECTION_THRESHOLD:g} N for at most "
+              f"{row['oscillation_time']:.2f} s")  # fmt: skip
 
     out = Path(args.out)
     out.mkdir(parents=True, exist_ok=True)

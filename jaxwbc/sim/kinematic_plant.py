@@ -4,8 +4,8 @@ Joints integrate q += dt qdot, the base moves on the exact unicycle arc, and the
 is rigid, so the reading is the hand force transported to the tool, (F_h, (p_end -
 p_tool) x F_h), with no delay, less the wrench the inertia of the robot's declared load
 takes in the commanded motion (`jaxwbc.control.load`; a step of the command is an
-acceleration spread over the period). `make_plant("kinematic")` declares none: the
-paper's massless plank, the reading is the hand force exactly. It implements
+acceleration spread over the period). `make_plant("kinematic")` declares none (the
+paper's massless plank): the reading is the hand force exactly. It implements
 `jaxwbc.sim.plant.Plant`.
 """
 

@@ -14,7 +14,8 @@ torque about the tool point, with the plank's weight removed (a calibrated F/T).
 
 The implementations, by name (`PLANTS`; `make_plant` builds one):
 - "kinematic": `jaxwbc.sim.kinematic_plant.KinematicPlant`, perfect velocity tracking
-  (the paper's assumption);
+  and a massless plank for the sensor (the paper's assumptions: its robot declares no
+  load, so a controller that compensates the load's inertia compensates nothing);
 - "mjx": `jaxwbc.sim.mjx_plant.MjxPlant`, the shipped MJCF in MuJoCo MJX.
 """
 
@@ -88,8 +89,8 @@ def make_plant(plant: str | Plant = DEFAULT_PLANT, robot: Robot | None = None) -
     if plant == "kinematic":
         from jaxwbc.sim.kinematic_plant import KinematicPlant
 
-        # the paper's assumption by default: the sensor reads the hand force exactly
-        return KinematicPlant(robot if robot is not None else Robot.mir100_ur10e().without_load())
+        # the paper's assumption: the sensor reads the hand force exactly (no load inertia)
+        return KinematicPlant((robot if robot is not None else Robot.mir100_ur10e()).without_load())
     robot = robot if robot is not None else Robot.mir100_ur10e()
     if plant == "mjx":
         from jaxwbc.sim.mjx_plant import MjxPlant
