@@ -8,6 +8,8 @@ the law to the energy inequality per step and the closed loop to a settled respo
 
 from __future__ import annotations
 
+import functools
+
 import jax
 import jax.numpy as jnp
 import numpy as np
@@ -165,40 +167,75 @@ def test_the_operators_that_cycled_now_need_less_effort_than_with_the_fixed_admi
     assert np.all(np.asarray(metrics.tank_min)[1] > eps + 1e-3)
 
 
-# --- the real port on MJX: the plank's inertia in the reading -------------------------
-
-REST = """
-name = "rest"
-duration = 2.0
-log_every = 1
-[operator]
-model = "impulse"
-impulse_force = [0.0, 0.0, 0.0]
-waypoints = [[3.45, 0.0]]
-"""
+# --- the real port: the plank's inertia in the reading ---------------------------------
 
 
-@pytest.mark.parametrize("presets", [("default",), ("paper", "paper_twist")])
-def test_at_rest_on_mjx_every_preset_reads_nothing_and_the_tank_holds(presets):
-    """No hand force, the robot at rest on MJX: the reading (which carries the plank's
-    5 kg, 10.4 kg m^2 about the grasp) stays below 1 N RMS and the tank neither fills
-    nor drains. Before the load's inertia was compensated, `paper` read a sign-flipping
-    force growing to 354 N and its tank filled by 5 J from nothing."""
-    from jaxwbc.sim import scenario as scenario_lib
-    from jaxwbc.sim.loop import rollout
-    from jaxwbc.sim.plant import make_plant
+def _at_rest(params, seconds=2.0, dt=0.002):
+    """The controller on the shipped model in native MuJoCo (the MJX plant's model, servos
+    and calibration, without its compile), no hand force: (readings (n, 6), tanks (n,))."""
+    import mujoco
 
-    scenario = scenario_lib.loads(REST)
-    plant = make_plant("mjx")
-    stacked = jax.tree.map(
-        lambda *x: jnp.stack(x), *(getattr(jaxwbc.Params, name)() for name in presets)
-    )
-    _, log = jax.jit(jax.vmap(lambda p: rollout(scenario, p, plant)))(stacked)
-    wrench = np.asarray(log.wrench)
-    force_rms = np.sqrt(np.mean(np.sum(wrench[..., :3] ** 2, axis=-1), axis=-1))
-    assert np.all(force_rms < 1.0), dict(zip(presets, force_rms, strict=True))
-    tank = np.asarray(log.tank_energy)
-    np.testing.assert_allclose(tank, float(PARAMS.tank.energy_init), rtol=0, atol=1e-6)
+    from jaxwbc.sim import mjx_plant
+    from jaxwbc.sim import model as model_lib
+
+    robot = jaxwbc.Robot.mir100_ur10e()
+    model = model_lib.load_model()
+    data = mujoco.MjData(model)
+    n = mjx_plant._CONTROLLED
+    data.qpos[:n] = np.concatenate([np.zeros(3), np.asarray(robot.q_home)])
+    mujoco.mj_forward(model, data)
+    name = lambda kind, label: mujoco.mj_name2id(model, kind, label)  # noqa: E731
+    tool = name(mujoco.mjtObj.mjOBJ_SITE, "tool")
+    plank = name(mujoco.mjtObj.mjOBJ_BODY, "plank")
+    force = model.sensor_adr[name(mujoco.mjtObj.mjOBJ_SENSOR, "ft_force")]
+    torque = model.sensor_adr[name(mujoco.mjtObj.mjOBJ_SENSOR, "ft_torque")]
+    h = float(model.opt.timestep)
+    servo = jax.jit(functools.partial(mjx_plant.servo_setpoint, robot), static_argnums=4)
+    calibrate = jax.jit(mjx_plant.calibrated_wrench)
+    step = jax.jit(lambda state, obs: jaxwbc.step(params, robot, state, obs, dt))
+
+    def observe():
+        wrench = calibrate(
+            data.site_xmat[tool].reshape(3, 3), data.sensordata[force : force + 3],
+            data.sensordata[torque : torque + 3], data.xipos[plank] - data.site_xpos[tool],
+            model.body_mass[plank],
+        )  # fmt: skip
+        return jaxwbc.Observation.create(wrench, data.qpos[:3], data.qpos[3:n])
+
+    state, reference = jaxwbc.init(params, robot, observe()), jnp.asarray(data.qpos[:n])
+    readings, tanks = [], []
+    for _ in range(round(seconds / dt)):
+        obs = observe()
+        command, state, info = step(state, obs)
+        readings.append(np.asarray(obs.wrench))
+        tanks.append(float(info.tank_energy))
+        for _ in range(round(dt / h)):
+            ctrl, reference = servo(
+                reference, jnp.asarray(data.qpos[:n]), command.wheel_speeds,
+                command.joint_speeds, h,
+            )  # fmt: skip
+            data.ctrl[:] = np.asarray(ctrl)
+            mujoco.mj_step(model, data)
+    return np.array(readings), np.array(tanks)
+
+
+@pytest.mark.parametrize("preset", ["default", "paper", "paper_twist"])
+def test_at_rest_with_the_plank_every_preset_reads_nothing_and_the_tank_holds(preset):
+    """No hand force, the robot at rest holding the 5 kg plank (10.4 kg m^2 about the
+    grasp): the reading stays below 1 N RMS over 2 s and the tank neither fills nor
+    drains. Before the load's inertia was compensated, `paper` read a sign-flipping
+    force growing to 354 N on MJX and its tank filled by 5 J from nothing."""
+    params = getattr(jaxwbc.Params, preset)()
+    readings, tanks = _at_rest(params)
+    force_rms = np.sqrt(np.mean(np.sum(readings[:, :3] ** 2, axis=1)))
+    assert force_rms < 1.0
+    np.testing.assert_allclose(tanks, float(params.tank.energy_init), rtol=0, atol=1e-6)
+
+
+def test_without_the_compensation_the_paper_preset_does_not_stand_still():
+    """The reference for the test above: the same run with `load_compensation` off."""
+    readings, _ = _at_rest(jaxwbc.Params.paper(load_compensation=False))
+    assert np.sqrt(np.mean(np.sum(readings[:, :3] ** 2, axis=1))) > 10.0
 
 
 # --- the stress scenario and the benefit -----------------------------------------------

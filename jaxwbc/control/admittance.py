@@ -38,10 +38,11 @@ Discrete-time choices:
   acceleration, so it meets the lowered damping; with no push at rest |xdd_d| = 0 and
   D = D_f in either branch.
 - D is clamped first and M follows the clamped D. The decelerating M is bounded by
-  M_f: the printed law makes it exceed M_f once D rises by more than ~19 N s/m above
-  D_f, against its own intent ("the load does not feel heavier"), and following the
-  unclamped D (220 N s/m at a stiff hand's reversal) made M jump from 3.5 to 16 kg
-  within 10 ms. Then M is clamped to [mass_min, mass_max].
+  M_f (a smooth minimum, at most 0.7% of M_f below the hard one): the printed law makes
+  it exceed M_f once D rises by more than ~19 N s/m above D_f, against its own intent
+  ("the load does not feel heavier"), and following the unclamped D (220 N s/m at a
+  stiff hand's reversal) made M jump from 3.5 to 16 kg within 10 ms. Then M is clamped
+  to [mass_min, mass_max].
 
 Passivity of the time-varying mass (`advance`). With the storage S = 1/2 M xd^2 per
 axis, M xdd + D xd = F gives dS/dt = F xd - (D - dM/dt / 2) xd^2: the admittance is
@@ -191,9 +192,10 @@ def adapt(params: AdmittanceParams, velocity: jax.Array, force: jax.Array) -> Ad
     damping = jnp.clip(damping, params.damping_min, params.damping_max)
     ratio = mass_f / damping_f
     mass_acc = ratio * damping
-    mass_dec = jnp.minimum(
+    mass_dec = _smooth_min(
         ratio * (1 - params.beta * (1 - jnp.exp(-params.eta * (damping - damping_f)))) * damping,
         mass_f,
+        0.01 * mass_f,
     )
     mass = jnp.clip(jnp.where(accelerating, mass_acc, mass_dec), params.mass_min, params.mass_max)
     return Adaptation(
@@ -235,6 +237,13 @@ def advance(params: AdmittanceParams, mass, damping, velocity, force, dt, calm=F
     growth = 2 * dissipated / jnp.where(bounded, end_sq, 1.0)
     new_mass = jnp.where(bounded, jnp.minimum(adapted.mass, mass + growth), adapted.mass)
     return Step(new_velocity, acceleration, new_mass, damping, adapted.intention, dissipated)
+
+
+def _smooth_min(a, b, width) -> jax.Array:
+    """A smooth minimum never above min(a, b) (at most `width` log 2 below it), so that a
+    bound it sets holds and the loss stays differentiable in the gains where the law
+    crosses it (a hard min put a kink inside the tuning tests' difference steps)."""
+    return -width * jnp.logaddexp(-a / width, -b / width)
 
 
 def storage(mass, velocity) -> jax.Array:
