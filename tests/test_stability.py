@@ -280,3 +280,17 @@ def test_after_the_impulse_the_variable_admittance_stops_the_load_sooner():
     metrics, _ = jax.jit(jax.vmap(lambda p: rollout(scenario, p)))(both)
     fixed, variable = np.asarray(metrics.stopping_distance)
     assert variable < 0.9 * fixed
+
+
+def test_the_shipped_parameter_files_are_the_presets_they_stand_for():
+    from pathlib import Path
+
+    from jaxwbc import params_file
+
+    folder = Path(__file__).parent.parent / "evaluations"
+    twist = jaxwbc.Params.paper_twist()
+    for name, expected in (("paper_twist", twist), ("paper_twist_fixed", twist.fixed_admittance())):
+        read = params_file.read(folder / f"{name}.json")
+        assert jax.tree.structure(read) == jax.tree.structure(expected)  # the same flags
+        for leaf, reference in zip(jax.tree.leaves(read), jax.tree.leaves(expected), strict=True):
+            np.testing.assert_allclose(np.asarray(leaf), np.asarray(reference), rtol=1e-12)
