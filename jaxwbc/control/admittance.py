@@ -231,7 +231,10 @@ def advance(params: AdmittanceParams, mass, damping, velocity, force, dt, calm=F
     damping = damping + gain * (adapted.damping - damping)
     adapted = adapted._replace(mass=target_mass)
     new_velocity, acceleration = integrate(mass, damping, velocity, force, dt)
-    dissipated = damping * squared_velocity_integral(mass, damping, velocity, force, dt)
+    # >= 0 exactly; rounding in the closed form must not make a growth bound negative
+    dissipated = damping * jnp.maximum(
+        squared_velocity_integral(mass, damping, velocity, force, dt), 0.0
+    )
     end_sq = new_velocity * new_velocity
     bounded = end_sq > jnp.finfo(end_sq.dtype).tiny
     growth = 2 * dissipated / jnp.where(bounded, end_sq, 1.0)
