@@ -116,12 +116,11 @@ def test_adaptation_law_matches_hand_computed_values():
     ]
     expected_mass = [
         4 * 16 / 20,  # 3.2
-        # 3.42, as printed (the smooth bound at M_f takes 2e-8 off)
-        -0.04 * np.logaddexp(-(4 / 20) * (1 - 0.5 * (1 - np.exp(-0.2 * 5))) * 25 / 0.04, -4 / 0.04),
+        (4 / 20) * (1 - 0.5 * (1 - np.exp(-0.2 * 5))) * 25,  # 3.42: below M_f, as printed
         4 * 10 / 20,  # 2
         10 * 20 / 50,  # 4
         2.5,  # 10 * (-50) / 50 < mass_min: clamped
-        10.0,  # from the clamped D: 0.2 * (1 - 0.5 (1 - e^-30)) * 200 = 20 > M_f: bounded
+        10.0 + 0.1 * (1 - np.exp(-100.0)),  # from the clamped D: 20 > M_f, bent to M_f + 1%
     ]
     np.testing.assert_allclose(adapted.damping, expected_damping, rtol=1e-14)
     np.testing.assert_allclose(adapted.mass, expected_mass, rtol=1e-14)

@@ -125,12 +125,13 @@ def test_every_step_of_the_admittance_is_passive(
     beta=st.floats(0.05, 0.95),
     eta=st.floats(0.001, 2.0),
 )
-def test_the_decelerating_mass_never_exceeds_the_nominal_mass(velocity, force, alpha_d, beta, eta):
+def test_the_decelerating_mass_never_exceeds_its_bound(velocity, force, alpha_d, beta, eta):
     law = PARAMS.replace(alpha_d=alpha_d, beta=beta, eta=eta).validate().admittance
     adapted = admittance.adapt(law, jnp.asarray(velocity), jnp.asarray(force))
     decelerating = np.asarray(adapted.intention) == admittance.DECELERATING
     mass = np.asarray(adapted.mass)
-    assert np.all(mass[decelerating] <= np.asarray(law.mass_default)[decelerating])
+    bound = np.asarray(law.mass_default) * (1 + admittance.DECELERATING_MASS_MARGIN)
+    assert np.all(mass[decelerating] <= bound[decelerating] + 1e-12)
 
 
 # --- the two operators of the 0.25 m segment sweep that cycled ----------------------

@@ -38,7 +38,8 @@ Discrete-time choices:
   acceleration, so it meets the lowered damping; with no push at rest |xdd_d| = 0 and
   D = D_f in either branch.
 - D is clamped first and M follows the clamped D. The decelerating M is bounded by
-  M_f (a smooth minimum, at most 0.7% of M_f below the hard one): the printed law makes
+  M_f (up to 1%: above M_f it bends smoothly to M_f (1 + DECELERATING_MASS_MARGIN), so
+  that the gains' gradient has no kink there): the printed law makes
   it exceed M_f once D rises by more than ~19 N s/m above D_f, against its own intent
   ("the load does not feel heavier"), and following the unclamped D (220 N s/m at a
   stiff hand's reversal) made M jump from 3.5 to 16 kg within 10 ms. Then M is clamped
@@ -82,6 +83,7 @@ from jaxwbc.control.robot import N_TWIST
 ACCELERATING = 1
 DECELERATING = -1
 ADAPTATIONS = ("per_axis", "vector")
+DECELERATING_MASS_MARGIN = 0.01  # the decelerating M stays below M_f (1 + this)
 
 _LINEAR_ANGULAR = "kg (x, y, z), kg m^2 (roll, pitch, yaw)"
 _DAMPING_UNIT = "N s/m (x, y, z), N m s/rad (roll, pitch, yaw)"
@@ -192,10 +194,10 @@ def adapt(params: AdmittanceParams, velocity: jax.Array, force: jax.Array) -> Ad
     damping = jnp.clip(damping, params.damping_min, params.damping_max)
     ratio = mass_f / damping_f
     mass_acc = ratio * damping
-    mass_dec = _smooth_min(
+    mass_dec = _soft_ceiling(
         ratio * (1 - params.beta * (1 - jnp.exp(-params.eta * (damping - damping_f)))) * damping,
         mass_f,
-        0.01 * mass_f,
+        DECELERATING_MASS_MARGIN * mass_f,
     )
     mass = jnp.clip(jnp.where(accelerating, mass_acc, mass_dec), params.mass_min, params.mass_max)
     return Adaptation(
@@ -242,11 +244,13 @@ def advance(params: AdmittanceParams, mass, damping, velocity, force, dt, calm=F
     return Step(new_velocity, acceleration, new_mass, damping, adapted.intention, dissipated)
 
 
-def _smooth_min(a, b, width) -> jax.Array:
-    """A smooth minimum never above min(a, b) (at most `width` log 2 below it), so that a
-    bound it sets holds and the loss stays differentiable in the gains where the law
-    crosses it (a hard min put a kink inside the tuning tests' difference steps)."""
-    return -width * jnp.logaddexp(-a / width, -b / width)
+def _soft_ceiling(value, ceiling, margin) -> jax.Array:
+    """`value` up to `ceiling`, then bending smoothly to `ceiling + margin`: equal to the
+    value below the ceiling (so a law that sits at it, as the fixed admittance's does, is
+    untouched), continuously differentiable through it (a hard min put a kink inside the
+    tuning tests' difference steps), never above `ceiling + margin`."""
+    excess = jnp.maximum(value - ceiling, 0.0)
+    return jnp.where(value > ceiling, ceiling - margin * jnp.expm1(-excess / margin), value)
 
 
 def storage(mass, velocity) -> jax.Array:
