@@ -15,9 +15,9 @@ one period late closes a loop of gain m / M > 1 through the servos: measured on 
 growing to 354 N, and the tank filled by 5 J from nothing. The controller adds back the
 inertial wrench of the motion it commanded one period earlier (`Robot.load_*`: the
 plank's mass, centre of mass and inertia; the command's twist and its change), which the
-servos carry out within the period, so that it reads the hand's wrench; the kinematic
-plant puts the same term in its reading, from the motion it carries out. Two choices,
-both measured:
+servos carry out within the period, so that it reads the hand's wrench. The MJX
+plant's and the simulated robot's readings carry the term; the kinematic plant's
+massless plank does not, and its robot declares no load. Two choices, both measured:
 - The commanded motion, not the measured one: the measured acceleration is a second
   difference of poses, and on the real-time loop's simulated robot (sensor ages and
   period jitter of milliseconds) its noise made the reading exceed the watchdog's 80 N.

@@ -1,12 +1,11 @@
 """The kinematic plant: the paper's assumption of perfect velocity tracking.
 
 Joints integrate q += dt qdot, the base moves on the exact unicycle arc, and the plank
-is rigid, so the reading is the hand force transported to the tool, (F_h, (p_end -
-p_tool) x F_h), with no delay, less the wrench the inertia of the robot's declared load
-takes in the commanded motion (`jaxwbc.control.load`; a step of the command is an
-acceleration spread over the period). `make_plant("kinematic")` declares none (the
-paper's massless plank): the reading is the hand force exactly. It implements
-`jaxwbc.sim.plant.Plant`.
+is rigid and massless for the sensor, so the reading is the hand force transported to
+the tool, (F_h, (p_end - p_tool) x F_h), with no delay. Its robot should declare no
+load (`make_plant` strips it, `Robot.without_load`): a controller that compensates a
+declared load's inertia (`jaxwbc.control.load`) would add a force this reading does not
+carry. It implements `jaxwbc.sim.plant.Plant`.
 """
 
 from __future__ import annotations
@@ -17,8 +16,8 @@ from typing import NamedTuple
 import jax
 import jax.numpy as jnp
 
-from jaxwbc.control import kinematics, linalg, load
-from jaxwbc.control.robot import N_QDOT, N_TWIST, Robot
+from jaxwbc.control import kinematics
+from jaxwbc.control.robot import N_QDOT, Robot
 from jaxwbc.sim.plant import Sense, transported_wrench
 
 
@@ -33,8 +32,6 @@ class KinematicState(NamedTuple):
     base_pose: jax.Array  # (3,)
     q_arm: jax.Array  # (N_JOINTS,)
     qdot: jax.Array  # (N_QDOT,) last applied command
-    twist: jax.Array  # (N_TWIST,) the tool's twist under it
-    twist_rate: jax.Array  # (N_TWIST,) its change from the previous one, per second
 
 
 @jax.tree_util.register_dataclass
@@ -45,9 +42,7 @@ class KinematicPlant:
     robot: Robot
 
     def init(self, base_pose, q_arm) -> KinematicState:
-        dtype = base_pose.dtype
-        zeros = jnp.zeros((N_TWIST,), dtype)
-        return KinematicState(base_pose, q_arm, jnp.zeros((N_QDOT,), dtype), zeros, zeros)
+        return KinematicState(base_pose, q_arm, jnp.zeros((N_QDOT,), base_pose.dtype))
 
     def observe(self, state: KinematicState) -> Sense:
         kin, offset = far_end(self.robot, state.base_pose, state.q_arm)
@@ -62,20 +57,16 @@ class KinematicPlant:
         )
 
     def wrench(self, state, sense: Sense, hand_force) -> jax.Array:
-        R_world_tool = kinematics.tool_pose(self.robot, state.base_pose, state.q_arm)[1]
-        inertial = load.inertial_wrench(self.robot, R_world_tool, state.twist, state.twist_rate)
-        return transported_wrench(sense.p_tool, sense.p_end, hand_force) - inertial
+        del state
+        return transported_wrench(sense.p_tool, sense.p_end, hand_force)
 
     def step(self, state: KinematicState, command, hand_force, dt) -> KinematicState:
         del hand_force
         qdot = jnp.concatenate([command.wheel_speeds, command.joint_speeds])
-        twist = linalg.mm(kinematics.jacobian(self.robot, state.base_pose, state.q_arm), qdot)
         return KinematicState(
             base_pose=kinematics.integrate_base(
                 self.robot, state.base_pose, command.wheel_speeds, dt
             ),
             q_arm=state.q_arm + dt * command.joint_speeds,
             qdot=qdot,
-            twist=twist,
-            twist_rate=(twist - state.twist) / dt,
         )
