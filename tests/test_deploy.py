@@ -21,6 +21,7 @@ import pytest
 
 import jaxwbc
 from jaxwbc import export
+from jaxwbc.control import oscillation
 from jaxwbc.deploy import command as deploy_command
 from jaxwbc.deploy import faults as faults_lib
 from jaxwbc.deploy import mcap_log, mir, speed_profile, ur
@@ -56,6 +57,7 @@ ARMED = {
     "wrench-limit": ("force_limit", "torque_limit"),
     "grip-lost": ("grip_force_from", "grip_force_to", "grip_window"),
     "command-ack": ("command_ack_max_age",), "comm-loss": ("comm_timeout",),
+    "oscillation": ("oscillation_limit", "oscillation_duration"),
 }  # fmt: skip
 # How long after the fault each rule may take: its own bound, then the cycle that sees it.
 BOUND = {
@@ -63,7 +65,12 @@ BOUND = {
     "stale-joints": DEFAULTS.joints_max_age, "non-finite": 0.0, "wrench-limit": 0.0,
     "grip-lost": DEFAULTS.grip_window, "command-ack": DEFAULTS.command_ack_max_age,
     "comm-loss": DEFAULTS.comm_timeout,
+    "oscillation": DEFAULTS.oscillation_duration + oscillation.WINDOW,
 }  # fmt: skip
+# The shaking must outlast the oscillation rule's duration and the index's rise, and the
+# reset comes after it: (fault duration, reset, run duration) s
+SHAKING = (BOUND["oscillation"] + 0.2, FAULT_AT + BOUND["oscillation"] + 0.5)
+SHAKING = (*SHAKING, SHAKING[1] + 0.6)
 SCHEDULING = 3 * PERIOD + 0.02  # s: a sensor sample's age, the cycle, a late wake-up
 
 
@@ -101,9 +108,11 @@ def test_each_fault_trips_its_rule_ramps_to_zero_and_latches_until_reset(live, t
     rule = faults_lib.RULE[kind]
     config = dataclasses.replace(RELAXED, **{f: getattr(DEFAULTS, f) for f in ARMED[rule]})
     # a 0.1 s spike: one at its default 20 ms could fall between two cycles of a busy core
-    fault = faults_lib.Fault(kind, FAULT_AT, 0.1 if kind == "wrench-spike" else FAULT_FOR)
+    timing = {"wrench-spike": (0.1, RESET_AT, DURATION), "shaking": SHAKING}
+    fault_for, reset_at, duration = timing.get(kind, (FAULT_FOR, RESET_AT, DURATION))
+    fault = faults_lib.Fault(kind, FAULT_AT, fault_for)
     robot = SimRobot("shuttle", faults=(fault,), seed=3)
-    loop, summary, topics = _run(live, tmp_path, robot, config)
+    loop, summary, topics = _run(live, tmp_path, robot, config, duration, (reset_at,))
 
     injected = robot.origin + FAULT_AT - loop._t0  # on the loop's clock
     assert summary.trips, "nothing tripped"
@@ -297,6 +306,24 @@ def test_watchdog_config_errors_name_the_field():
     with pytest.raises(jaxwbc.ConfigError, match=r"--inject='stale@1'"):
         faults_lib.parse("stale@1")
     assert faults_lib.parse("comm-loss@1.5+0.25") == faults_lib.Fault("comm-loss", 1.5, 0.25)
+
+
+def test_oscillation_rule_times_the_stretch_above_the_limit():
+    config = watchdog_lib.WatchdogConfig()
+    watchdog = watchdog_lib.Watchdog(config, PERIOD)
+    above = config.oscillation_limit * 1.01
+
+    def stretch(index, seconds, start):
+        for k in range(round(seconds / PERIOD) + 1):
+            watchdog.note_controller(False, start + k * PERIOD, index)
+        return [rule for rule, _ in watchdog.check(start + seconds, None)]
+
+    assert stretch(above, config.oscillation_duration - 2 * PERIOD, 0.0) == []
+    assert stretch(config.oscillation_limit, PERIOD, 10.0) == []  # at the limit: calm again
+    assert stretch(above, config.oscillation_duration - 2 * PERIOD, 20.0) == []
+    assert stretch(above, config.oscillation_duration, 30.0) == ["oscillation"]
+    watchdog.clear_counts()  # a trip restarts the clock
+    assert [rule for rule, _ in watchdog.check(40.0, None)] == []
 
 
 def test_speed_profile_lowers_the_box_and_the_guard_meets_every_limit():

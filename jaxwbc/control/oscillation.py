@@ -35,6 +35,11 @@ DETECTION_THRESHOLD = 3.0
 the controller's own trigger (`AdmittanceParams.oscillation_threshold`). A person's
 voluntary pull at walking pace stays below it (0.5-2.9 N on the stress scenario's calm
 draws); the stops that stiff, delayed operators fight reach 6-10 N."""
+SUSTAINED_SECONDS = 1.0
+"""s: an interaction oscillates when the index stays above its threshold this long: the
+evaluation's criterion (`evaluate.run.stability_report`) and the default of the runtime's
+`oscillation` rule. Longer than a fought stop of the passive variable law (at most 0.91 s
+on 1000 stress draws), shorter than the fixed admittance's fights (up to 4.6 s)."""
 
 
 def observe(lowpass, power, force, dt) -> tuple[jax.Array, jax.Array, jax.Array]:

@@ -21,12 +21,16 @@ RULE = {
     "grip-loss": "grip-lost",  # the person lets go of the plank
     "drop-commands": "command-ack",  # the drives stop applying the commands sent
     "comm-loss": "comm-loss",  # the connection is lost: no reading, no command
+    "shaking": "oscillation",  # the plank is shaken: a coupling that rings, a person fighting
 }
 KINDS = tuple(RULE)
 # How long a fault lasts when the flag gives no +DURATION: a spike is a spike, the
 # rest persist to the end of the run.
 DEFAULT_DURATION = {"wrench-spike": 0.02}
 SPIKE_FORCE = 250.0  # N along world x: well above any pull a person makes
+# The shaking's force on the plank (at its centre of mass) along world x: 8 Hz, above a person's
+# voluntary bandwidth and near the 5-10 N index of a fought stop once sensed
+SHAKE_FORCE, SHAKE_HZ = 15.0, 8.0
 
 
 @dataclasses.dataclass(frozen=True)

@@ -256,7 +256,11 @@ class RealTimeLoop:
             self._reset_next = False
             ran = True
             finite = bool(np.isfinite(controller_command.vector()).all())
-            self.watchdog.note_controller(bool(info.get("fault", 0)) or not finite)
+            self.watchdog.note_controller(
+                bool(info.get("fault", 0)) or not finite,
+                t_read,
+                float(info.get("oscillation_index", 0.0)),
+            )
             if not finite:
                 trips = [("controller-fault", "non-finite command from the controller")]
         t_control = time.perf_counter()

@@ -294,6 +294,10 @@ class SimRobot:
             wrench[:] = np.nan
         if self._active_at("wrench-spike", relative):
             wrench[0] += faults_lib.SPIKE_FORCE
+        if self._active_at("shaking", relative):
+            xfrc = xfrc.copy()
+            phase = 2 * math.pi * faults_lib.SHAKE_HZ * relative
+            xfrc[0] += faults_lib.SHAKE_FORCE * math.sin(phase)
         if self._active_at("grip-loss", relative):
             xfrc = np.zeros(6)  # the person has let go
         sample = _Sample(

@@ -18,6 +18,14 @@ readings for `grip-lost` (see its limit below):
 | deadline | `deadline_misses` consecutive cycles whose step + I/O ended past the period |
 |  | (a stall that loses whole periods counts each one) |
 | controller-fault | `controller_faults` consecutive steps with the controller's fault flag |
+| oscillation | the controller's oscillation index (the RMS of the sensed force above |
+|  | 5 Hz, `control.oscillation`) above `oscillation_limit` for `oscillation_duration` |
+
+The oscillation rule is the evaluation's criterion of an oscillating interaction, run
+online with the same threshold and duration: the passive variable law stays below it
+on every stress draw measured, and a person fighting the robot, or a coupling that rings,
+stops it. Its clock starts again after a trip (the controller is not stepped while
+stopped, and its state, index included, restarts with the reset).
 
 The grip rule's limit: the sensed force is not the person's pull, it also carries the
 load's inertia (a 5 kg plank decelerating with the admittance at 3 m/s^2 reads 15 N
@@ -44,13 +52,14 @@ import math
 
 import numpy as np
 
+from jaxwbc.control import oscillation
 from jaxwbc.control.robot import N_WHEELS
 from jaxwbc.deploy.interface import Command, Reading
 from jaxwbc.errors import ConfigError
 
 RULES = (
     "stale-wrench", "stale-joints", "stale-base", "non-finite", "wrench-limit", "grip-lost",
-    "command-ack", "comm-loss", "deadline", "controller-fault",
+    "command-ack", "comm-loss", "deadline", "controller-fault", "oscillation",
 )  # fmt: skip
 
 
@@ -72,6 +81,8 @@ class WatchdogConfig:
     comm_timeout: float | None = None  # default: 5 control periods
     deadline_misses: int = 5
     controller_faults: int = 3
+    oscillation_limit: float = oscillation.DETECTION_THRESHOLD  # N
+    oscillation_duration: float = oscillation.SUSTAINED_SECONDS
     wheel_deceleration: float = 20.0  # rad/s^2 (1.25 m/s^2 at the MiR100's wheels)
     joint_deceleration: float = 4.0  # rad/s^2
     ramp_time_max: float = 0.5
@@ -118,6 +129,8 @@ class Watchdog:
         self._alpha = 1.0 - math.exp(-period / self.config.grip_filter)
         self._misses = 0
         self._faults = 0
+        self._oscillating_since: float | None = None
+        self._oscillating_for = 0.0
         self._last_read = -math.inf
         self._last_send = -math.inf
         self._read_failing = self._send_failing = False
@@ -142,9 +155,17 @@ class Watchdog:
     def clear_counts(self) -> None:
         """Forget consecutive misses and faults: a trip has stopped what caused them."""
         self._misses = self._faults = 0
+        self._oscillating_since, self._oscillating_for = None, 0.0
 
-    def note_controller(self, fault: bool) -> None:
+    def note_controller(self, fault: bool, now: float, oscillation_index: float = 0.0) -> None:
+        """One step's fault flag and oscillation index (N; not a number counts as above)."""
         self._faults = self._faults + 1 if fault else 0
+        if oscillation_index <= self.config.oscillation_limit:
+            self._oscillating_since, self._oscillating_for = None, 0.0
+        else:
+            if self._oscillating_since is None:
+                self._oscillating_since = now
+            self._oscillating_for = now - self._oscillating_since
 
     def start(self, now: float) -> None:
         """The clock of the comm-loss rule starts now (a connection just made)."""
@@ -170,6 +191,9 @@ class Watchdog:
             trips.append(("deadline", f"{self._misses} consecutive cycles past the deadline"))
         if self._faults >= c.controller_faults:
             trips.append(("controller-fault", f"{self._faults} consecutive faulted steps"))
+        if self._oscillating_for >= c.oscillation_duration:
+            trips.append(("oscillation", f"oscillation index above {c.oscillation_limit:g} N "
+                          f"for {self._oscillating_for:.2f} s"))  # fmt: skip
         if reading is None:
             return trips
         for sensor, bound in (

@@ -46,6 +46,7 @@ from pathlib import Path
 import numpy as np
 
 from jaxwbc import files, params_file, provenance, tables
+from jaxwbc.control import oscillation
 from jaxwbc.errors import ConfigError
 from jaxwbc.evaluate.bootstrap import paired_ratio
 
@@ -246,7 +247,7 @@ def evaluate_controllers(spec: dict, out: str | Path, named: dict, *, progress=T
     return report
 
 
-OSCILLATION_SECONDS = 1.0
+OSCILLATION_SECONDS = oscillation.SUSTAINED_SECONDS
 """A draw oscillates when the oscillation index stays above its threshold this long..."""
 EFFORT_BLOWUP = 2.0
 """... or when its effort impulse is more than this many times the fixed admittance's."""
