@@ -9,7 +9,11 @@ packing the input vector and bringing the output vector back to the host (the st
 stays on the device); the live step's, building the `Observation` and reading the
 command; the baseline's, its NumPy maths and the OSQP update + solve.
 
-Run: python benchmarks/latency.py [--calls 100000] [--warmup 2000]
+The process runs as `jaxwbc run` does: the in-line flags (`runtime.IN_LINE_FLAGS`) and
+synchronous dispatch; `--no-in-line` leaves both out, as the package did before the step
+was one in-line loop (run both, one after the other, for their ratio).
+
+Run: python benchmarks/latency.py [--calls 100000] [--warmup 2000] [--no-in-line]
 """
 
 from __future__ import annotations
@@ -22,13 +26,15 @@ from pathlib import Path
 
 from jaxwbc import runtime
 
-runtime.configure()
+IN_LINE = "--no-in-line" not in sys.argv
+runtime.configure(in_line=IN_LINE)
 
 import jax  # noqa: E402
 import jax.numpy as jnp  # noqa: E402
 import numpy as np  # noqa: E402
 
 jax.config.update("jax_enable_x64", True)
+jax.config.update("jax_cpu_enable_async_dispatch", not IN_LINE)
 
 import jaxwbc  # noqa: E402
 from jaxwbc import export  # noqa: E402
@@ -76,6 +82,8 @@ def main() -> None:
     parser = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     parser.add_argument("--calls", type=int, default=100_000)
     parser.add_argument("--warmup", type=int, default=2_000)
+    parser.add_argument("--no-in-line", action="store_true",
+                        help="no in-line flags, asynchronous dispatch (as before)")  # fmt: skip
     args = parser.parse_args()
 
     params, robot = jaxwbc.Params.default(), jaxwbc.Robot.mir100_ur10e()
@@ -124,7 +132,9 @@ def main() -> None:
     rows.append(("NumPy + OSQP baseline", measure(baseline_step, baseline_calls, 200)))
 
     reference = np.median(rows[-1][1])
-    print(f"{args.calls} calls after {args.warmup} warm-up calls (baseline: {baseline_calls})\n")
+    setting = "in-line flags, synchronous dispatch" if IN_LINE else "no in-line flags"
+    print(f"{args.calls} calls after {args.warmup} warm-up calls (baseline: {baseline_calls}); "
+          f"{setting}\n")  # fmt: skip
     print("| step | median (us) | p99 (us) | baseline median / this |")
     print("|---|---:|---:|---:|")
     for name, times in rows:

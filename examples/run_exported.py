@@ -17,16 +17,25 @@ from __future__ import annotations
 import argparse
 import hashlib
 import json
+import os
 import struct
 import sys
 import time
 
-# No XLA flags on purpose: the fusion-emitter switch jaxwbc sets for MJX makes this
-# small single-instance step slower (measured 546 vs 418 us median), and a real-time loop
-# should run pinned to one core (`taskset -c 1 python ...`: 246 us median here), which
-# spares the cross-thread hand-offs of XLA's tiny kernels.
+# Before jax starts: the exported step is one while loop, which XLA:CPU runs in-line, as
+# one kernel, when its state is under this bound (the default, 1 KiB, is below it); the
+# fusion-emitter switch is the one jaxwbc sets for MJX (measured harmless here). The same
+# flags as `jaxwbc.runtime.configure(in_line=True)`. Pin a real-time loop to one core
+# (`taskset -c 1 python ...`).
+os.environ["XLA_FLAGS"] = " ".join([
+    os.environ.get("XLA_FLAGS", ""), "--xla_cpu_use_fusion_emitters=false",
+    "--xla_backend_extra_options=xla_cpu_small_while_loop_byte_threshold=100000000",
+])  # fmt: skip
 import jax
 import numpy as np
+
+# one call a period, waited for at once: no hand-over to a dispatch thread
+jax.config.update("jax_cpu_enable_async_dispatch", False)
 
 MAGIC = b"JAXWBC\x00\x01"
 

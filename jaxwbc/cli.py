@@ -111,7 +111,8 @@ def main(argv: list[str] | None = None) -> int:
     devices = args.devices
     if devices is None and args.command == "sweep":
         devices = runtime.available_cores()  # one XLA CPU device per core: the batch uses them all
-    runtime.configure(host_device_count=devices)
+    # the commands that run the controller one step at a time run it in-line
+    runtime.configure(host_device_count=devices, in_line=args.command in ("run", "replay"))
     try:
         return args.handler(args)
     except UserError as error:

@@ -6,6 +6,14 @@ host devices. Both are XLA_FLAGS, read once when jax initialises its backend: th
 cannot be changed afterwards and the library never changes them at import time. The
 CLI and the test suite call `configure` first; users of the library call it at the top
 of their script (or export the same XLA_FLAGS themselves).
+
+A process that runs the controller one step at a time (`jaxwbc run`, `jaxwbc replay`,
+`examples/run_exported.py`, a user's own loop around `jaxwbc.export.load`) also wants
+`IN_LINE_FLAGS`: XLA:CPU then runs a while loop whose state is small in-line, as one
+kernel of generated code, and the exported step is such a loop (`export.artifact.in_line`).
+It is left out of the batched processes (sweeps, tuning, evaluation), whose loops carry
+whole batches and are better run by XLA's runtime. A process wants the same setting for
+the step it records and for its replay, so that both run the same code.
 """
 
 from __future__ import annotations
@@ -14,14 +22,20 @@ import os
 import sys
 
 CPU_FLAGS = ("--xla_cpu_use_fusion_emitters=false",)
+IN_LINE_OPTION = "xla_cpu_small_while_loop_byte_threshold=100000000"
+"""XLA:CPU's bound (bytes of loop state) under which it runs a while loop in-line; its
+default (1 KiB) is below the exported step's state."""
+IN_LINE_FLAGS = (f"--xla_backend_extra_options={IN_LINE_OPTION}",)
 
 
-def configure(host_device_count: int | None = None) -> str:
+def configure(host_device_count: int | None = None, in_line: bool = False) -> str:
     """Add the CPU flags (and optionally a forced host device count) to XLA_FLAGS.
 
     Args:
         host_device_count: number of XLA CPU devices to create, or None to leave the
             default (one). Use the number of cores to shard a batch over all of them.
+        in_line: add `IN_LINE_FLAGS`, for a process that runs the exported step one
+            call at a time.
 
     Returns:
         The resulting XLA_FLAGS string.
@@ -35,11 +49,12 @@ def configure(host_device_count: int | None = None) -> str:
             "jaxwbc.runtime.configure() must run before jax initialises its backend; "
             "call it at the top of the program, before any jax computation"
         )
-    os.environ["XLA_FLAGS"] = xla_flags(os.environ.get("XLA_FLAGS", ""), host_device_count)
+    existing = os.environ.get("XLA_FLAGS", "")
+    os.environ["XLA_FLAGS"] = xla_flags(existing, host_device_count, in_line)
     return os.environ["XLA_FLAGS"]
 
 
-def xla_flags(existing: str = "", host_device_count: int | None = None) -> str:
+def xla_flags(existing: str = "", host_device_count: int | None = None, in_line=False) -> str:
     """`existing` XLA_FLAGS with the CPU flags added (and the device count set): for a
     process about to start, such as a Ray worker (`jaxwbc.sweep.cluster`)."""
     flags = existing.split()
@@ -47,6 +62,13 @@ def xla_flags(existing: str = "", host_device_count: int | None = None) -> str:
         name = flag.split("=")[0]
         if not any(f.split("=")[0] == name for f in flags):
             flags.append(flag)
+    if in_line:
+        extra = "--xla_backend_extra_options="
+        given = [f for f in flags if f.startswith(extra)]
+        if not given:
+            flags.append(extra + IN_LINE_OPTION)
+        elif IN_LINE_OPTION.split("=")[0] not in given[-1]:  # keep the user's other options
+            flags[flags.index(given[-1])] = given[-1] + "," + IN_LINE_OPTION
     if host_device_count is not None:
         if host_device_count < 1:
             raise ValueError(f"host_device_count={host_device_count}: must be >= 1")
@@ -65,3 +87,8 @@ def available_cores() -> int:
 def _jax_backend_started() -> bool:
     xla_bridge = sys.modules.get("jax._src.xla_bridge")
     return bool(xla_bridge is not None and getattr(xla_bridge, "_backends", None))
+
+
+def in_line_enabled() -> bool:
+    """Whether this process's XLA_FLAGS run small while loops in-line."""
+    return IN_LINE_OPTION.split("=")[0] in os.environ.get("XLA_FLAGS", "")

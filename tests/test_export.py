@@ -164,6 +164,56 @@ def test_example_runs_without_jaxwbc_and_reproduces_the_live_commands(
     assert produced["fault"][90] == 1 and np.all(np.delete(produced["fault"], 90) == 0)
 
 
+# What the loaded step compiles to under the in-line flags: the entry computation
+# (parameters, constants and tuples aside), its while loops and its in-line calls. Run
+# in a fresh process: XLA_FLAGS are read once, when jax starts.
+_COMPILED = """
+import json, sys
+from jaxwbc import runtime
+runtime.configure(in_line=sys.argv[2] == "1")
+import jax
+jax.config.update("jax_enable_x64", True)
+import numpy as np
+from jaxwbc import export
+loaded = export.load(sys.argv[1])
+args = (np.zeros(loaded.layouts["input"]["size"]), loaded.zero_state())
+text = loaded._call.lower(*args).compile().as_text()
+entry = text[text.index("ENTRY"):].split("\\n}")[0].splitlines()[1:]
+plumbing = ("parameter(", "constant(", "tuple(", "get-tuple-element(", "bitcast(", "copy(")
+kernels = [line for line in entry if not any(p in line for p in plumbing)]
+whiles = sum(" while(" in k for k in kernels)
+in_line = sum(" call(" in k for k in kernels)
+custom = text.count("custom-call(")
+print(json.dumps({"kernels": len(kernels), "whiles": whiles, "in_line_calls": in_line,
+                  "custom_calls": custom, "in_line": runtime.in_line_enabled()}))
+"""
+
+
+def test_the_step_compiles_to_one_in_line_loop(artifacts):
+    """A jaxlib that drops the in-line option, or a change that puts a custom call or the
+    step's kernels back at the top level, fails here rather than slowing down unseen."""
+    result = subprocess.run(
+        [sys.executable, "-c", _COMPILED, str(artifacts["baked"]), "1"],
+        capture_output=True, text=True, timeout=300, check=False,
+    )  # fmt: skip
+    assert result.returncode == 0, result.stderr
+    compiled = json.loads(result.stdout.splitlines()[-1])
+    assert compiled["in_line"]
+    # XLA:CPU hoists a loop it runs in-line into one call; the rest is a few set-up fusions
+    assert compiled["whiles"] == 0 and compiled["in_line_calls"] == 1, compiled
+    assert compiled["kernels"] <= 25, compiled
+    assert compiled["custom_calls"] == 0, compiled  # LAPACK calls split the kernel
+
+
+def test_in_line_flags_keep_the_users_other_backend_options():
+    from jaxwbc import runtime
+
+    flags = runtime.xla_flags("--xla_backend_extra_options=a=1", in_line=True).split()
+    assert f"--xla_backend_extra_options=a=1,{runtime.IN_LINE_OPTION}" in flags
+    assert runtime.xla_flags(" ".join(flags), in_line=True).split() == flags  # idempotent
+    assert runtime.IN_LINE_OPTION not in runtime.xla_flags("", in_line=False)
+
+
 def test_live_controller_class_matches_the_jitted_step(recorded):
     observations, _, _ = recorded
     controller = jaxwbc.Controller(PARAMS, ROBOT, dt=DT)

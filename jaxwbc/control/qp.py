@@ -525,8 +525,9 @@ def _warm_state(rows: _Rows, z0, nb, act0, dep_tol):
     occ_f = occ.astype(dtype)
     mask = occ_f[:, None] * occ_f[None, :]
     G = (N_free @ N_free.T) * mask + jnp.diag(1.0 - occ_f)
-    L = jnp.linalg.cholesky(G)
-    L_inv = jax.scipy.linalg.solve_triangular(L, jnp.eye(K, dtype=dtype), lower=True)
+    # unrolled, not LAPACK: no custom call in the step (`linalg`)
+    L = linalg.cholesky(G)
+    L_inv = linalg.lower_triangular_inverse(L)
     M = (L_inv.T @ L_inv) * mask
     if K < m:
         warm = cold._replace(M=M, N=N_s, srow=srow, sact=sact, act=act0)

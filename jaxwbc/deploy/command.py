@@ -111,6 +111,9 @@ def run_command(args: argparse.Namespace) -> int:
     import jax
 
     jax.config.update("jax_enable_x64", True)
+    # one call a cycle, waited for at once: dispatching it to another thread only adds a
+    # hand-over to the cycle
+    jax.config.update("jax_cpu_enable_async_dispatch", False)
     from jaxwbc import __version__, files, params_file
     from jaxwbc.control.controller import Params
     from jaxwbc.control.robot import Robot
