@@ -6,8 +6,9 @@ step on a perfect-tracking plant, an obstacle beside the path, a varying push) i
 loop, one step at a time, as a 500 Hz controller would, and the time of every call is
 recorded after a warm-up; median and p99 are reported. The artifact's time includes
 packing the input vector and bringing the output vector back to the host (the state
-stays on the device); the live step's, building the `Observation` and reading the
-command; the baseline's, its NumPy maths and the OSQP update + solve.
+stays on the device); the live step's (`jaxwbc.Controller`, the same packed step
+compiled in-process), its packing of the numpy `Observation` and reading the command;
+the baseline's, its NumPy maths and the OSQP update + solve.
 
 The process runs as `jaxwbc run` does: the in-line flags (`runtime.IN_LINE_FLAGS`) and
 synchronous dispatch; `--no-in-line` leaves both out, as the package did before the step
@@ -108,8 +109,9 @@ def main() -> None:
     controller.init(log[0])
 
     def live_step(k):
-        obs = jaxwbc.Observation(*(jnp.asarray(x) for x in log[k % LOG_STEPS]))
-        command = controller.step(obs)
+        # numpy leaves, as a sensor driver gives them (a jnp.asarray per leaf costs more
+        # than the step: ~140 us each, measured)
+        command = controller.step(log[k % LOG_STEPS])
         return np.asarray(command.wheel_speeds), np.asarray(command.joint_speeds)
 
     rows.append(

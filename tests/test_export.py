@@ -217,7 +217,7 @@ def test_in_line_flags_keep_the_users_other_backend_options():
 def test_live_controller_class_matches_the_jitted_step(recorded):
     observations, _, _ = recorded
     controller = jaxwbc.Controller(PARAMS, ROBOT, dt=DT)
-    step = jax.jit(jaxwbc.step)
+    step = live_step(PARAMS, ROBOT, baked=True)  # the gains are its constants too
     state = None
     for k in range(20):
         obs = jaxwbc.Observation(**{n: jnp.asarray(v[k]) for n, v in observations.items()})
@@ -225,10 +225,16 @@ def test_live_controller_class_matches_the_jitted_step(recorded):
             controller.init(obs)
             state = jaxwbc.init(PARAMS, ROBOT, obs)
         command = controller.step(obs)
-        expected, state, _ = step(PARAMS, ROBOT, state, obs, DT)
+        expected, state, info = step(state, obs, DT)
         np.testing.assert_array_equal(command.joint_speeds, expected.joint_speeds)
         np.testing.assert_array_equal(command.wheel_speeds, expected.wheel_speeds)
     assert float(controller.state.tank_energy) == float(state.tank_energy)
+    for mine, expected in zip(
+        jax.tree.leaves(controller.state), jax.tree.leaves(state), strict=True
+    ):
+        # the packed state round-trips; a leaf that is no output may be fused otherwise (1 ulp)
+        np.testing.assert_allclose(mine, expected, rtol=1e-12, atol=1e-12)
+    np.testing.assert_array_equal(controller.info.oscillation_index, info.oscillation_index)
 
 
 # --- damaged and mismatched artifacts ---------------------------------------------------

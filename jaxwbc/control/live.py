@@ -1,19 +1,90 @@
-"""A stateful single-instance controller for a user's own control loop."""
+"""The controller one step at a time: a stateful `Controller` for a user's own loop, and
+`in_line`, the form in which it and the exported artifact compile.
+
+A 500 Hz loop pays for every call more than for its arithmetic: each pytree leaf passed
+in or out is a buffer to hand over, and each of the step's ~300 kernels a dispatch from
+XLA's runtime (measured: the step with its 22 pytree arguments took 848 us, packed into
+vectors 435 us). So both run the same packed form: the gains and the robot closed over
+as constants, one input vector, one state vector, one output vector, the step inside a
+while loop that XLA:CPU runs in-line as one kernel when the process has
+`runtime.IN_LINE_FLAGS`.
+"""
 
 from __future__ import annotations
 
 import jax
+import jax.numpy as jnp
+import numpy as np
+from jax import lax
 
 from jaxwbc.control.controller import Command, Info, Observation, Params, State, init, step
 from jaxwbc.control.robot import Robot
 
-# One compiled step shared by every Controller: a second instance with the same shapes
-# reuses it instead of compiling again.
-_STEP = jax.jit(step)
+_INIT = jax.jit(init)
+
+
+def in_line(function, sizes, dtype):
+    """`function` (vectors in, vectors of `sizes` out) as the body of a while loop.
+
+    XLA:CPU runs a while loop whose state is small enough in-line, as one kernel of
+    generated code, instead of dispatching each of the step's kernels (and ~37 more per
+    QP iteration) from its runtime (`runtime.IN_LINE_FLAGS`). XLA removes a loop it can
+    prove runs once and hoists out of a loop what does not depend on it, so the trip
+    count is computed from the input (1; 2 when its first entry is NaN) and the inputs
+    ride in the loop's state behind a select XLA cannot resolve. Neither changes the
+    result: the inputs reach the body unchanged on every trip, so the output is the
+    function's exactly; the loop only changes how the step is scheduled.
+    """
+
+    def wrapped(*args):
+        trips = 1 + jnp.isnan(args[0][0]).astype(jnp.int32)
+
+        def body(carry):
+            count, inputs, _ = carry
+            kept = tuple(jnp.where(count >= trips, 0.0, x) for x in inputs)
+            return count + 1, kept, function(*inputs)
+
+        zeros = tuple(jnp.zeros((size,), dtype) for size in sizes)
+        state = (jnp.int32(0), tuple(args), zeros)
+        return lax.while_loop(lambda carry: carry[0] < trips, body, state)[2]
+
+    return wrapped
+
+
+class _Packing:
+    """Where each leaf of a pytree lies in one flat vector of `dtype` (ints and bools
+    travel as floats: exact for the controller's flags and counters)."""
+
+    def __init__(self, tree, dtype):
+        leaves, self.treedef = jax.tree.flatten(tree)
+        self.shapes = [np.shape(leaf) for leaf in leaves]
+        self.dtypes = [np.asarray(leaf).dtype for leaf in leaves]
+        self.sizes = [int(np.prod(shape)) for shape in self.shapes]
+        self.offsets = np.concatenate([[0], np.cumsum(self.sizes)]).astype(int)
+        self.size = int(self.offsets[-1])
+        self.dtype = dtype
+
+    def pack(self, tree) -> np.ndarray:
+        leaves = jax.tree.leaves(tree)
+        return np.concatenate([np.ravel(np.asarray(leaf, self.dtype)) for leaf in leaves])
+
+    def pack_traced(self, tree) -> jax.Array:
+        leaves = jax.tree.leaves(tree)
+        return jnp.concatenate([jnp.ravel(leaf).astype(self.dtype) for leaf in leaves])
+
+    def unpack(self, vector):
+        """The pytree of a vector: numpy leaves of a numpy vector, traced of a traced one."""
+        spans = zip(self.offsets[:-1], self.offsets[1:], self.shapes, self.dtypes, strict=True)
+        leaves = [vector[a:b].reshape(shape).astype(dtype) for a, b, shape, dtype in spans]
+        return jax.tree.unflatten(self.treedef, leaves)
 
 
 class Controller:
-    """Keeps the controller state between calls and runs the jitted `step`.
+    """Keeps the controller state between calls and runs the packed, in-line step.
+
+    The gains, the robot and `dt` are constants of its compiled step (one compile per
+    Controller and observation shape). `state` and `info` are the pytrees of the last
+    step, rebuilt from their vectors when read.
 
     Examples:
         >>> import jaxwbc
@@ -34,17 +105,54 @@ class Controller:
         self.params = params.validate()
         self.robot = robot.validate()
         self.dt = float(dt)
-        self.state: State | None = None
-        self.info: Info | None = None
+        self._state_vector = None
+        self._output = None
+        self._compiled = None  # (observation packing, state packing, output packing, step)
+
+    @property
+    def state(self) -> State | None:
+        if self._state_vector is None:
+            return None
+        return self._compiled[1].unpack(np.asarray(self._state_vector))
+
+    @property
+    def info(self) -> Info | None:
+        if self._output is None:
+            return None
+        return self._compiled[2].unpack(self._output)[1]
 
     def init(self, obs: Observation) -> None:
         """Reset the state (admittance at rest, default M and D, initial tank energy)."""
-        self.state = init(self.params, self.robot, obs)
-        self.info = None
+        state = _INIT(self.params, self.robot, obs)
+        if self._compiled is None or self._compiled[0].shapes != _Packing(obs, float).shapes:
+            self._compiled = self._compile(obs, state)
+        self._state_vector = self._compiled[1].pack(state)
+        self._output = None
 
     def step(self, obs: Observation) -> Command:
         """One control step; the diagnostics of the last step are in `self.info`."""
-        if self.state is None:
+        if self._state_vector is None:
             self.init(obs)
-        command, self.state, self.info = _STEP(self.params, self.robot, self.state, obs, self.dt)
-        return command
+        observations, _, outputs, compiled = self._compiled
+        self._state_vector, output = compiled(observations.pack(obs), self._state_vector)
+        self._output = np.asarray(output)
+        wheels, joints = outputs.sizes[:2]
+        return Command(self._output[:wheels], self._output[wheels : wheels + joints])
+
+    def _compile(self, obs: Observation, state: State):
+        params, robot, dt = self.params, self.robot, self.dt
+        dtype = np.asarray(state.velocity).dtype
+        observations, states = _Packing(obs, dtype), _Packing(state, dtype)
+        command, _, info = jax.eval_shape(lambda: step(params, robot, state, obs, dt))
+        outputs = _Packing((Command(*(np.zeros(c.shape, c.dtype) for c in command)),
+                            Info(*(np.zeros(i.shape, i.dtype) for i in info))), dtype)  # fmt: skip
+
+        def packed(obs_vector, state_vector):
+            command, new_state, info = step(
+                params, robot, states.unpack(state_vector),
+                observations.unpack(obs_vector), dt,
+            )  # fmt: skip
+            return states.pack_traced(new_state), outputs.pack_traced((command, info))
+
+        compiled = jax.jit(in_line(packed, (states.size, outputs.size), dtype))
+        return observations, states, outputs, compiled

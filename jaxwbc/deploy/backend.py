@@ -16,11 +16,9 @@ import numpy as np
 
 from jaxwbc import params_file
 from jaxwbc.control import controller as ctl
-from jaxwbc.control.live import _STEP
+from jaxwbc.control.live import Controller
 from jaxwbc.control.robot import Robot
 from jaxwbc.deploy.interface import Command
-
-_INIT = jax.jit(ctl.init)
 
 
 def observation(reading, time: float) -> ctl.Observation:
@@ -72,23 +70,26 @@ class ArtifactBackend:
 
 
 class LiveBackend:
-    """`jaxwbc.step` with `params`, jitted once (the shared compiled step)."""
+    """`jaxwbc.step` with `params`: a `jaxwbc.Controller`, the artifact's packed, in-line
+    form compiled in this process (one compile per period)."""
 
     def __init__(self, params: ctl.Params, robot: Robot | None = None):
         self.params = params.validate()
         self.robot = (robot or Robot.mir100_ur10e()).validate()
-        self._state = None
+        self._controller: Controller | None = None
 
     def describe(self) -> dict:
         return {"kind": "live", "params": params_file.to_json(self.params)}
 
     def step(self, obs: ctl.Observation, dt: float, reset: bool):
         obs = jax.tree_util.tree_map(np.asarray, obs)
-        if reset or self._state is None:
-            self._state = _INIT(self.params, self.robot, obs)
-        command, self._state, info = _STEP(self.params, self.robot, self._state, obs, dt)
-        command, info = jax.device_get((command, info))
+        if self._controller is None or self._controller.dt != float(dt):
+            self._controller, reset = Controller(self.params, self.robot, dt), True
+        if reset:
+            self._controller.init(obs)
+        command = self._controller.step(obs)
         return (
-            Command(np.asarray(command.wheel_speeds), np.asarray(command.joint_speeds)),
-            dict(info._asdict()),
-        )
+            Command(np.asarray(command.wheel_speeds, np.float64),
+                    np.asarray(command.joint_speeds, np.float64)),
+            dict(self._controller.info._asdict()),
+        )  # fmt: skip

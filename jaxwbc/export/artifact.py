@@ -53,10 +53,10 @@ from pathlib import Path
 import jax
 import jax.numpy as jnp
 import numpy as np
-from jax import lax
 
 from jaxwbc import __version__, files, params_file
 from jaxwbc.control import controller as ctl
+from jaxwbc.control.live import in_line
 from jaxwbc.control.robot import N_JOINTS, N_WHEELS, Robot
 from jaxwbc.errors import ArtifactError, ConfigError
 from jaxwbc.export.packing import flatten, layout, pack, unflatten, unpack
@@ -163,34 +163,6 @@ def build_function(params: ctl.Params, robot: Robot, variant: str, max_obstacles
         del layouts["params"]
     sizes = (layouts["state"]["size"], layouts["output"]["size"])
     return in_line(packed_step, sizes, dtype), layouts
-
-
-def in_line(function, sizes, dtype):
-    """`function` (vectors in, vectors of `sizes` out) as the body of a while loop.
-
-    XLA:CPU runs a while loop whose state is small enough in-line, as one kernel of
-    generated code, instead of dispatching each of the step's ~300 kernels (and ~37 more
-    per QP iteration) from its runtime (`runtime.IN_LINE_FLAGS`). XLA removes a loop it
-    can prove runs once and hoists out of a loop what does not depend on it, so the trip
-    count is computed from the input (1; 2 when its first entry is NaN) and the inputs
-    ride in the loop's state behind a select XLA cannot resolve. Neither changes the
-    result: the inputs reach the body unchanged on every trip, so the output is the
-    function's exactly; the loop only changes how the step is scheduled.
-    """
-
-    def wrapped(*args):
-        trips = 1 + jnp.isnan(args[0][0]).astype(jnp.int32)
-
-        def body(carry):
-            count, inputs, _ = carry
-            kept = tuple(jnp.where(count >= trips, 0.0, x) for x in inputs)
-            return count + 1, kept, function(*inputs)
-
-        zeros = tuple(jnp.zeros((size,), dtype) for size in sizes)
-        state = (jnp.int32(0), tuple(args), zeros)
-        return lax.while_loop(lambda carry: carry[0] < trips, body, state)[2]
-
-    return wrapped
 
 
 def export(
