@@ -88,11 +88,11 @@ def _check_arguments(args) -> tuple:
 def _robot(args, injected):
     from jaxwbc.errors import ConfigError
 
-    if args.robot == "sim":
-        from jaxwbc.deploy.sim_robot import SimRobot
+    if args.robot == "sim":  # in its own process: its physics never takes the loop's core
+        from jaxwbc.deploy.sim_process import SimRobotProcess
 
-        return SimRobot(args.scenario, latency=args.latency, jitter=args.jitter,
-                        faults=injected, seed=args.seed)  # fmt: skip
+        return SimRobotProcess(args.scenario, latency=args.latency, jitter=args.jitter,
+                               faults=injected, seed=args.seed)  # fmt: skip
     module_name, _, function = args.robot.partition(":")
     import importlib
 
@@ -166,6 +166,12 @@ def run_command(args: argparse.Namespace) -> int:
     signal.signal(signal.SIGTERM, stop)
     print(f"run: {args.robot} robot at {args.rate:g} Hz, {args.profile} profile, log {args.log}"
           " (Ctrl-C stops; kill -USR1 resets a latched stop)", flush=True)  # fmt: skip
+
+    def started():
+        if loop.startup_warning:
+            print(f"run: warning: {loop.startup_warning}", flush=True)
+
+    loop.on_start = started
     summary = loop.run(args.duration)
     work = sorted(summary.work)
     p99 = work[int(0.99 * (len(work) - 1))] if work else float("nan")

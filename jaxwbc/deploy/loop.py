@@ -1,8 +1,9 @@
 """The real-time loop of `jaxwbc run`: read, check, control, send, log, once a period.
 
 Scheduling is by `time.perf_counter()`: cycle k is due at t0 + k / rate and the loop
-sleeps until then (`time.sleep`, which releases the GIL for the simulated robot's
-thread; no busy wait). A cycle that starts more than a whole period late skips to the
+sleeps until then (`time.sleep`; no spin: measured on two cores, a loop that spins to
+the due time took the core XLA's thread runs the step on, and the step took 650 us
+instead of 90). A cycle that starts more than a whole period late skips to the
 next due time (each skipped period counts as a miss). With `pin` the loop's thread is
 pinned to that core (`os.sched_setaffinity` on its thread id).
 
@@ -42,6 +43,10 @@ from jaxwbc.deploy.interface import Command, CommunicationError, RobotInterface
 from jaxwbc.errors import ConfigError
 
 
+def _ms(seconds: float) -> str:
+    return f"{1e3 * seconds:.1f} ms"
+
+
 def check_timing(*, rate: float | None = None, duration: float | None = None,
                  pin: int | None = None) -> None:  # fmt: skip
     """The loop's timing arguments, or a one-line error naming the option (`jaxwbc run`
@@ -55,6 +60,10 @@ def check_timing(*, rate: float | None = None, duration: float | None = None,
 
 
 HISTORY = 100_000  # cycles whose timings a summary keeps (200 s at 500 Hz)
+WARM_UP_STEPS = 50  # controller calls before the clock starts
+AGE_SAMPLING = 0.5  # s: how long the warm-up watches the sensors' ages
+AGE_MARGIN = 3.0  # default sensor-age bound / the oldest sample of the warm-up
+STEP_SHARE = 0.8  # of the period: a step slower than this (p99) cannot hold the rate
 
 
 @dataclasses.dataclass
@@ -117,6 +126,9 @@ class RealTimeLoop:
         self._stopped = False
         self._ending: float | None = None  # when the end of the run began (its ramp)
         self._stale_at_start = False
+        self.startup: dict = {}
+        self.startup_warning: str | None = None
+        self.on_start = lambda: None  # called after the warm-up, before the clock starts
         self._t0: float | None = None
         self._wall0 = time.time_ns()
         self._last_sent = Command.zero()
@@ -141,6 +153,7 @@ class RealTimeLoop:
             sys.setswitchinterval(1e-4)  # a background thread hands the GIL back within 0.1 ms
             self.robot.start()
             compiled = self._warm_up()  # s, reported in the start event
+            self.on_start()
             self._loop(duration, compiled)
         finally:
             self._shutdown()
@@ -153,10 +166,15 @@ class RealTimeLoop:
         self._wall0 = time.time_ns()
         self.watchdog.start(self._t0)
         self._reset_next = True
+        bounds = ", ".join(f"{s} {_ms(b)}" for s, b in self._age_bounds().items())
+        step = self.startup["step_median"]
         detail = (f"rate {1 / self.period:g} Hz, profile {self.profile.name}, "
-                  f"controller compiled in {compiled:.2f} s")  # fmt: skip
+                  f"controller compiled in {compiled:.2f} s, step {1e6 * step:.0f} us, "
+                  f"sensor-age bounds {bounds}")  # fmt: skip
         if self._stale_at_start:
             detail += ", sensors still stale after 2 s"
+        if self.startup_warning:
+            self._event(self._t0, "warning", "", self.startup_warning)
         self._event(self._t0, "start", "", detail)
         k = 0
         while True:
@@ -187,34 +205,67 @@ class RealTimeLoop:
                 k += behind
 
     def _warm_up(self) -> float:
-        """Compile the controller on a first reading before the clock starts (s taken).
+        """Compile the controller before the clock starts, and measure what this machine
+        and the robot deliver (s taken to compile).
 
-        The command is not sent: the first cycle restarts the controller (reset) anyway.
-        Then wait (at most 2 s) until every sensor is fresh by its own bound: a busy
-        compile may have starved a simulated robot.
+        The controller runs `WARM_UP_STEPS` times on the first reading (commands not
+        sent; the first cycle restarts it anyway): every compiled variant of the call is
+        built, and the steps after the first time the step on this machine. Then the
+        sensors are read until every one is fresh by half its bound (at most 2 s), then
+        for `AGE_SAMPLING` s more: the sensor-age bounds left at their default (`None`)
+        become `AGE_MARGIN` times the oldest sample seen, and never less than 3
+        periods, so that the rules judge a sensor by the pace its robot keeps, not a
+        guess. `self.startup` keeps the figures; `startup_warning` says in one line when
+        the step cannot hold the rate.
         """
-        start = time.perf_counter()
         reading = self._read_within(5.0)
-        command, _ = self.backend.step(backend_lib.observation(reading, 0.0), self.period, True)
-        self.guard(command, reading)  # its Cartesian speeds compile too
-        compiled = time.perf_counter() - start
+        obs = backend_lib.observation(reading, 0.0)
+        times = []
+        for k in range(WARM_UP_STEPS):
+            began = time.perf_counter()
+            command, _ = self.backend.step(obs, self.period, k == 0)
+            self.guard(command, reading)  # its Cartesian speeds compile too
+            times.append(time.perf_counter() - began)
+        compiled = times[0]
         # a full collection after the compile takes long enough (and holds the GIL) to
-        # starve a simulated robot: before the freshness wait, not after it; what exists
+        # starve a simulated robot: before the age sampling, not after it; what exists
         # now is then never scanned again (shorter collector pauses during the run)
         gc.collect()
         gc.freeze()
-        c = self.watchdog.config
-        bounds = {"wrench": c.wrench_max_age, "joints": c.joints_max_age, "base": c.base_max_age}
-        waited = time.perf_counter()
-        while time.perf_counter() - waited < 2.0:
+        ages = {sensor: 0.0 for sensor in ("wrench", "joints", "base")}
+        waited, fresh_since = time.perf_counter(), None
+        while True:
             reading = self._read_within(1.0)
             now = time.perf_counter()
-            if all(now - reading.stamps[s] < bound / 2 for s, bound in bounds.items()):
+            fresh = all(now - reading.stamps[s] < b / 2 for s, b in self._age_bounds().items())
+            if fresh_since is None and fresh:
+                fresh_since = now  # the ages the robot keeps are sampled from here on
+            if fresh_since is not None:
+                for sensor in ages:
+                    ages[sensor] = max(ages[sensor], now - reading.stamps[sensor])
+                if now - fresh_since >= AGE_SAMPLING:
+                    break
+            if now - waited > 2.0 + AGE_SAMPLING:
                 break
             time.sleep(self.period)
-        else:
-            self._stale_at_start = True  # reported in the start event; the rules will trip
+        self._stale_at_start = fresh_since is None  # reported in the start event
+        if fresh_since is not None:
+            self.watchdog.derive_age_bounds(ages, AGE_MARGIN)
+        # the first calls after the compile still fill caches: the last half is the step
+        step = float(np.median(times[WARM_UP_STEPS // 2 :]))
+        self.startup = {"compile": compiled, "step_median": step, "step_times": times,
+                        "sensor_ages_max": ages, "age_bounds": self._age_bounds()}  # fmt: skip
+        if step > STEP_SHARE * self.period:
+            self.startup_warning = (
+                f"this machine steps the controller in {1e6 * step:.0f} us (median of the "
+                f"warm-up), more than {STEP_SHARE:.0%} of the {1e6 * self.period:.0f} us "
+                "period: the deadline rule will trip; lower --rate or pin the loop (--pin)"
+            )
         return compiled
+
+    def _age_bounds(self) -> dict[str, float]:
+        c = self.watchdog.config
+        return {"wrench": c.wrench_max_age, "joints": c.joints_max_age, "base": c.base_max_age}
 
     def _read_within(self, seconds: float):
         began = time.perf_counter()

@@ -67,10 +67,12 @@ RULES = (
 class WatchdogConfig:
     """Thresholds of the rules (seconds unless said). `None` bounds are set from the period."""
 
-    wrench_max_age: float | None = None  # default: 3 control periods
-    joints_max_age: float | None = None  # default: 3 control periods
-    base_max_age: float | None = None  # default: 3 control periods (a MiR pose at 10-20 Hz
-    #   needs ~0.15 s: set it for the installation)
+    # default: 3 control periods, or, in a `RealTimeLoop`, 3 times the oldest sample its
+    # warm-up saw (the pace the robot keeps), whichever is longer. A MiR pose at 10-20 Hz
+    # needs ~0.15 s: set `base_max_age` for the installation.
+    wrench_max_age: float | None = None
+    joints_max_age: float | None = None
+    base_max_age: float | None = None
     force_limit: float = 80.0  # N: three times the simulated person's most comfortable pull
     torque_limit: float = 200.0  # N m about the tool: force_limit at the plank's far end
     grip_force_from: float = 10.0  # N
@@ -123,6 +125,7 @@ class Watchdog:
 
     def __init__(self, config: WatchdogConfig, period: float):
         self.config = config.resolved(period)
+        self._given = config
         self._forces: collections.deque[tuple[float, float]] = collections.deque()
         self._filtered = 0.0
         self._period = period
@@ -135,6 +138,17 @@ class Watchdog:
         self._last_send = -math.inf
         self._read_failing = self._send_failing = False
         self._sent: collections.deque[float] = collections.deque(maxlen=4096)
+
+    def derive_age_bounds(self, ages: dict[str, float], margin: float) -> None:
+        """Set the sensor-age bounds the config left at `None` to `margin` times the
+        oldest sample seen per sensor (`ages`, s), and never below 3 periods."""
+        fields = {"wrench": "wrench_max_age", "joints": "joints_max_age", "base": "base_max_age"}
+        derived = {
+            field: max(3 * self._period, margin * ages[sensor])
+            for sensor, field in fields.items()
+            if getattr(self._given, field) is None
+        }
+        self.config = dataclasses.replace(self.config, **derived)
 
     def note_read(self, now: float, ok: bool) -> None:
         self._read_failing = not ok
