@@ -308,6 +308,35 @@ def test_watchdog_config_errors_name_the_field():
     assert faults_lib.parse("comm-loss@1.5+0.25") == faults_lib.Fault("comm-loss", 1.5, 0.25)
 
 
+def test_the_simulated_robot_in_its_own_process_relays_readings_commands_and_faults():
+    from jaxwbc.deploy.interface import CommunicationError
+    from jaxwbc.deploy.sim_process import RELAY_PERIOD, SimRobotProcess
+
+    robot = SimRobotProcess("shuttle", faults=(faults_lib.Fault("comm-loss", 0.3, 0.2),))
+    try:
+        robot.start()
+        first = robot.read()
+        assert time.perf_counter() - first.stamps["wrench"] < 0.05  # one clock, fresh
+        assert math.isnan(first.command_stamp) and robot.origin == math.inf
+        sent = time.perf_counter()
+        robot.send(Command(np.zeros(2), np.full(6, 0.1)), sent)
+        time.sleep(0.05)
+        reading = robot.read()
+        assert reading.command_stamp == sent  # the drives applied this very command
+        assert sent <= robot.origin <= sent + 0.05
+        assert reading.stamps["joints"] > first.stamps["joints"]  # the physics runs on
+        time.sleep(robot.origin + 0.35 - time.perf_counter())
+        with pytest.raises(CommunicationError):
+            robot.read()
+        time.sleep(0.3)
+        robot.read()  # the link is back
+        assert any("comm-loss" in text for _, text in robot.events())
+        assert robot.events() == []  # each event once
+    finally:
+        robot.close()
+    assert RELAY_PERIOD < PERIOD
+
+
 def test_oscillation_rule_times_the_stretch_above_the_limit():
     config = watchdog_lib.WatchdogConfig()
     watchdog = watchdog_lib.Watchdog(config, PERIOD)
