@@ -69,16 +69,33 @@ def _json_ready(value):
     return value
 
 
+def _as_list(value):
+    """The JSON encoder's fallback for numpy values (arrays and scalars)."""
+    if isinstance(value, np.ndarray | np.generic):
+        return value.tolist()
+    raise TypeError(f"not JSON serialisable: {type(value).__name__}")
+
+
 def encode(message: dict) -> bytes:
-    """JSON of a message; floats keep every bit (Python's repr), so replays are exact."""
-    return json.dumps(_json_ready(message), allow_nan=False).encode()
+    """JSON of a message; floats keep every bit (Python's repr), so replays are exact.
+
+    The usual message, all finite, goes straight through the C encoder with numpy
+    values converted as it meets them; one with a NaN or an infinity (which JSON cannot
+    hold, so the encoder refuses it) is rebuilt with `_json_ready` first. Measured: the
+    cycle's four messages took 0.66 ms through `_json_ready`.
+    """
+    try:
+        return json.dumps(message, default=_as_list, allow_nan=False).encode()
+    except ValueError:
+        return json.dumps(_json_ready(message), allow_nan=False).encode()
 
 
 class McapLog:
     """An MCAP writer for one run (see the module docstring). Use as a context manager.
 
     Messages are encoded and written in the caller's thread (the loop writes them after
-    its send, outside step + I/O: ~0.15 ms a cycle, a chunk's close ~1 ms every 0.5 s);
+    its send, outside step + I/O: measured 0.66 ms a cycle through `_json_ready` with
+    today's `Info`, see `encode`; a chunk's close ~1 ms every 0.5 s);
     only the fsync, which may take far longer on a busy disk and releases the GIL, runs
     in a thread of its own. (Encoding in a writer thread was measured to cost the loop
     ten times more: every GIL hand-back of the loop's XLA calls waited for it.) With
