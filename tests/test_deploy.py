@@ -310,7 +310,7 @@ def test_watchdog_config_errors_name_the_field():
 
 def test_the_simulated_robot_in_its_own_process_relays_readings_commands_and_faults():
     from jaxwbc.deploy.interface import CommunicationError
-    from jaxwbc.deploy.sim_process import RELAY_PERIOD, SimRobotProcess
+    from jaxwbc.deploy.sim_process import SimRobotProcess
 
     robot = SimRobotProcess("shuttle", faults=(faults_lib.Fault("comm-loss", 0.3, 0.2),))
     try:
@@ -334,7 +334,6 @@ def test_the_simulated_robot_in_its_own_process_relays_readings_commands_and_fau
         assert robot.events() == []  # each event once
     finally:
         robot.close()
-    assert RELAY_PERIOD < PERIOD
 
 
 def test_oscillation_rule_times_the_stretch_above_the_limit():

@@ -11,10 +11,13 @@ survive a fork) and relays it through one shared block of float64:
     command: seq, wheel speeds, joint speeds, stamp
 
 Each half is written under a sequence lock (odd while being written), so a reader
-never sees half a sample and neither side waits for the other. A relay thread in the
-child polls every `RELAY_PERIOD`: it applies a new command (`SimRobot.send`) and
-publishes the newest reading (`SimRobot.read`, with its latency and jitter), so a
-reading is at most that much older than in-process. Stamps are `time.perf_counter()`,
+never sees half a sample and neither side waits for the other. After every physics
+step the child's physics thread applies a new command (`SimRobot.send`) and publishes
+the newest reading (`SimRobot.read`, with its latency and jitter): in-process, too, a
+command takes effect at the next physics step and a reading is the last one taken. (A relay
+thread that polled every 0.25 ms instead cost the child a second busy thread: in one
+6 s run on two cores the joints' sample reached 16.6 ms of age, against 4.5 ms at most
+relayed from the physics thread.) Stamps are `time.perf_counter()`,
 CLOCK_MONOTONIC on Linux, one clock for both processes. Control (start, stop, close,
 the fault events) goes over a pipe, off the loop's per-cycle path: the loop asks for
 events only when the block says new ones were posted.
@@ -34,7 +37,6 @@ import numpy as np
 from jaxwbc.control.robot import N_JOINTS, N_WHEELS
 from jaxwbc.deploy.interface import Command, CommunicationError, Reading
 
-RELAY_PERIOD = 2.5e-4  # s
 _R_SEQ, _R_WRENCH, _R_BASE, _R_Q = 0, slice(1, 7), slice(7, 10), slice(10, 16)
 _R_STAMPS = {"wrench": 16, "joints": 17, "base": 18}
 _R_COMMAND_STAMP, _R_LOST, _R_ORIGIN, _R_EVENTS = 19, 20, 21, 22
@@ -156,53 +158,49 @@ def _serve(scenario: str, options: dict, memory_name: str, pipe) -> None:
     memory = shared_memory.SharedMemory(name=memory_name)
     block = np.ndarray((_SIZE,), np.float64, buffer=memory.buf)
     robot = SimRobot(scenario, **options)
-    running = threading.Event()
     pending: list = []
     lock = threading.Lock()
+    command_seq = [0.0]
 
     def relay():
-        command_seq = 0.0
-        while running.is_set():
-            seq = block[_C_SEQ]
-            if seq != command_seq and seq % 2 == 0:
-                vector = _read(block, _C_SEQ, _C_VECTOR)
-                stamp = float(block[_C_STAMP])
-                command_seq = seq
-                try:
-                    robot.send(Command.from_vector(vector), stamp)
-                except CommunicationError:
-                    pass  # the reading below says the link is lost
+        """After every physics step: apply a new command, publish the newest reading."""
+        seq = block[_C_SEQ]
+        if seq != command_seq[0] and seq % 2 == 0:
+            vector = _read(block, _C_SEQ, _C_VECTOR)
+            stamp = float(block[_C_STAMP])
+            command_seq[0] = seq
             try:
-                reading = robot.read()
-                values = [(_R_WRENCH, reading.wrench), (_R_BASE, reading.base_pose),
-                          (_R_Q, reading.q_arm), (_R_COMMAND_STAMP, reading.command_stamp),
-                          (_R_LOST, 0.0)]  # fmt: skip
-                values += [(i, reading.stamps[sensor]) for sensor, i in _R_STAMPS.items()]
+                robot.send(Command.from_vector(vector), stamp)
             except CommunicationError:
-                values = [(_R_LOST, 1.0)]
-            new = robot.events()
-            with lock:
-                pending.extend(new)
-                values.append((_R_EVENTS, block[_R_EVENTS] + len(new)))
-            values.append((_R_ORIGIN, robot.origin))
-            _write(block, _R_SEQ, values)
-            time.sleep(RELAY_PERIOD)
+                pass  # the reading below says the link is lost
+        try:
+            reading = robot.read()
+            values = [(_R_WRENCH, reading.wrench), (_R_BASE, reading.base_pose),
+                      (_R_Q, reading.q_arm), (_R_COMMAND_STAMP, reading.command_stamp),
+                      (_R_LOST, 0.0)]  # fmt: skip
+            values += [(i, reading.stamps[sensor]) for sensor, i in _R_STAMPS.items()]
+        except CommunicationError:
+            values = [(_R_LOST, 1.0)]
+        new = robot.events()
+        with lock:
+            pending.extend(new)
+            values.append((_R_EVENTS, block[_R_EVENTS] + len(new)))
+        values.append((_R_ORIGIN, robot.origin))
+        _write(block, _R_SEQ, values)
 
-    thread = threading.Thread(target=relay, name="jaxwbc-sim-relay", daemon=True)
     try:
         while True:
             request = pipe.recv()
             try:
                 if request == "start":
+                    robot.on_tick = relay
                     robot.start()
                     # what exists now is never scanned again: a full collection of the
                     # compiled operator's objects stalls the physics for tens of ms
                     gc.collect()
                     gc.freeze()
-                    running.set()
-                    thread.start()
                     while block[_R_SEQ] == 0:  # the first reading is published
-                        time.sleep(RELAY_PERIOD)
+                        time.sleep(robot.timestep)
                     pipe.send(("ok", None))
                 elif request == "stop":
                     robot.stop()
@@ -218,9 +216,6 @@ def _serve(scenario: str, options: dict, memory_name: str, pipe) -> None:
     except EOFError:  # the parent has gone
         pass
     finally:
-        running.clear()
-        if thread.is_alive():
-            thread.join(timeout=2.0)
         robot.close()
         try:
             pipe.send(("ok", None))  # the answer to "close"

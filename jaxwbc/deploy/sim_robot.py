@@ -169,6 +169,8 @@ class SimRobot:
         self._operator_ticks = 0
         self.physics_steps = 0
         self.late_steps = 0  # stalls of more than one timestep (the lost time is dropped)
+        # called by the physics thread after every step (`sim_process` relays from it)
+        self.on_tick = None
 
     # --- RobotInterface ---------------------------------------------------------------
 
@@ -257,6 +259,8 @@ class SimRobot:
                     with self._lock:
                         self._events.append((now, f"injected {fault.kind} at {fault.at:g} s"))
             self._physics_tick()
+            if self.on_tick is not None:
+                self.on_tick()
             n += 1
 
     def _physics_tick(self, warmup: bool = False) -> None:
