@@ -1,14 +1,15 @@
 """Timing of `jaxwbc run`'s real-time loop on this machine: the exported artifact against
-the simulated robot (native MuJoCo in its own thread), as `jaxwbc run --robot sim` runs.
+the simulated robot (native MuJoCo in its own process), as `jaxwbc run --robot sim` runs,
+with its XLA flags and synchronous dispatch.
 
-Two robots: `sim` (the simulated robot, in the loop's process) and `still` (one fixed
+Two robots: `sim` (the simulated robot, `SimRobotProcess`) and `still` (one fixed
 reading, answered at once: the loop and the controller alone). For each rate (500 Hz and
 1 kHz by default) it runs `--steps` cycles and reports the
 period jitter (the wake-up's lateness after each cycle's due time: median, p99, max),
 the step + I/O time of a cycle (read, watchdog, controller, speed guard, send: median,
-p99), the deadline misses per 10,000 periods (a cycle whose step + I/O ended past its
-period, plus whole periods skipped), and the simulated robot's physics stalls of more
-than one timestep. The log is written as in `jaxwbc run` (by its writer thread). The
+p99), and the deadline misses per 10,000 periods (a cycle whose step + I/O ended past
+its period, plus whole periods skipped). The log is written as in `jaxwbc run` (encoded
+in the loop's thread, after the send). The
 watchdogs run with thresholds too wide to trip, so that the controller runs in every
 cycle (a trip would latch it and make the later cycles cheaper).
 
@@ -23,17 +24,22 @@ import tempfile
 import time
 from pathlib import Path
 
-import jax
-import numpy as np
+from jaxwbc import runtime
+
+runtime.configure(in_line=True)  # as `jaxwbc run`
+
+import jax  # noqa: E402
+import numpy as np  # noqa: E402
 
 jax.config.update("jax_enable_x64", True)
+jax.config.update("jax_cpu_enable_async_dispatch", False)
 
 import jaxwbc  # noqa: E402
 from jaxwbc import export  # noqa: E402
 from jaxwbc.deploy import mcap_log  # noqa: E402
 from jaxwbc.deploy.backend import ArtifactBackend  # noqa: E402
 from jaxwbc.deploy.loop import RealTimeLoop  # noqa: E402
-from jaxwbc.deploy.sim_robot import SimRobot  # noqa: E402
+from jaxwbc.deploy.sim_process import SimRobotProcess  # noqa: E402
 from jaxwbc.deploy.watchdog import WatchdogConfig  # noqa: E402
 
 
@@ -43,7 +49,6 @@ class StillRobot:
 
     def __init__(self, reading):
         self.reading, self.command_stamp = reading, float("nan")
-        self.late_steps = self.physics_steps = 0
 
     def start(self):
         pass
@@ -68,7 +73,7 @@ class StillRobot:
 
 def measure(artifact: Path, rate: float, steps: int, pin: int | None, folder: Path,
             robot_kind: str) -> dict:  # fmt: skip
-    robot = SimRobot("shuttle")
+    robot = SimRobotProcess("shuttle")
     if robot_kind == "still":
         robot.start()
         first = robot.read()
@@ -91,7 +96,6 @@ def measure(artifact: Path, rate: float, steps: int, pin: int | None, folder: Pa
         "misses_per_10k": 1e4 * summary.missed / max(1, summary.steps + summary.skipped),
         "trips": sorted({rule for _, rule, _ in summary.trips}),
         "controller_steps": summary.controller_steps,
-        "sim_late": robot.late_steps, "sim_steps": robot.physics_steps,
     }  # fmt: skip
 
 
@@ -107,14 +111,14 @@ def main() -> None:
         print(f"loop timing, {args.steps} cycles per rate, artifact + simulated robot"
               f"{'' if args.pin is None else f', loop pinned to core {args.pin}'}")  # fmt: skip
         print("| robot | rate | jitter median / p99 / max (us) | step + I/O median / p99 (us) "
-              "| misses per 10k | sim physics stalls | controller steps |")  # fmt: skip
-        print("|---|---:|---:|---:|---:|---:|---:|")
+              "| misses per 10k | controller steps |")  # fmt: skip
+        print("|---|---:|---:|---:|---:|---:|")
         for robot_kind, rate in ((kind, rate) for kind in ("sim", "still") for rate in args.rates):
             r = measure(artifact, rate, args.steps, args.pin, folder, robot_kind)
             j, w = r["jitter_us"], r["work_us"]
             print(f"| {robot_kind} | {rate:g} Hz | {j[0]:.0f} / {j[1]:.0f} / {j[2]:.0f} | "
-                  f"{w[0]:.0f} / {w[1]:.0f} | {r['misses_per_10k']:.1f} | {r['sim_late']} of "
-                  f"{r['sim_steps']} | {r['controller_steps']} of {r['cycles']} |",
+                  f"{w[0]:.0f} / {w[1]:.0f} | {r['misses_per_10k']:.1f} | "
+                  f"{r['controller_steps']} of {r['cycles']} |",
                   flush=True)  # fmt: skip
             time.sleep(0.5)
 
