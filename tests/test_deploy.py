@@ -40,7 +40,7 @@ FAULT_AT, FAULT_FOR, RESET_AT, DURATION = 0.8, 0.6, 1.8, 2.4  # s
 RELAXED = watchdog_lib.WatchdogConfig(
     wrench_max_age=1.0, joints_max_age=1.0, base_max_age=1.0, force_limit=1e4,
     torque_limit=1e4, grip_force_from=1e4, command_ack_max_age=1.0, comm_timeout=1.0,
-    deadline_misses=10**6, controller_faults=10**6,
+    deadline_misses=10**6, controller_faults=10**6, oscillation_limit=1e4,
 )  # fmt: skip
 # The rules under test keep their defaults but for the sensor ages, set to 30 periods
 # (150 ms) rather than 3: a shared CI core's scheduling stalls (measured here up to tens
@@ -134,7 +134,7 @@ def test_each_fault_trips_its_rule_ramps_to_zero_and_latches_until_reset(live, t
     assert (speed[latched & (times > first_time + ramp + 2 * PERIOD)] == 0).all()  # latched
     assert speed[times > resets[0] + 0.2].max() > 0  # the controller runs again
     stops = [m["time"] for _, m in topics["/jaxwbc/event"] if m["kind"] == "stop"]
-    assert len(stops) == 1 and speed[-1] == 0  # the end of the run is a ramp too
+    assert len(stops) == 1 and speed[-1] == 0, summary.trips  # the end of the run ramps too
     ending = times >= stops[0] - PERIOD / 2
     assert (np.diff(speed[ending]) <= 1e-12).all()
 

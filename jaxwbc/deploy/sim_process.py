@@ -194,11 +194,11 @@ def _serve(scenario: str, options: dict, memory_name: str, pipe) -> None:
             try:
                 if request == "start":
                     robot.on_tick = relay
-                    robot.start()
-                    # what exists now is never scanned again: a full collection of the
-                    # compiled operator's objects stalls the physics for tens of ms
+                    # before the physics thread starts: a full collection holds the GIL
+                    # for 0.1 s here, and what exists now is never scanned again
                     gc.collect()
                     gc.freeze()
+                    robot.start()
                     while block[_R_SEQ] == 0:  # the first reading is published
                         time.sleep(robot.timestep)
                     pipe.send(("ok", None))
