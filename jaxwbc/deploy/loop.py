@@ -42,10 +42,6 @@ from jaxwbc.deploy.interface import Command, CommunicationError, RobotInterface
 from jaxwbc.errors import ConfigError
 
 
-def _ms(seconds: float) -> str:
-    return f"{1e3 * seconds:.1f} ms"
-
-
 def check_timing(*, rate: float | None = None, duration: float | None = None,
                  pin: int | None = None) -> None:  # fmt: skip
     """The loop's timing arguments, or a one-line error naming the option (`jaxwbc run`
@@ -168,7 +164,8 @@ class RealTimeLoop:
         self._wall0 = time.time_ns()
         self.watchdog.start(self._t0)
         self._reset_next = True
-        bounds = ", ".join(f"{s} {_ms(b)}" for s, b in self._age_bounds().items())
+        ages = self.watchdog.age_bounds().items()
+        bounds = ", ".join(f"{s} {watchdog_lib._ms(b)}" for s, b in ages)
         step = self.startup["step_median"]
         detail = (f"rate {1 / self.period:g} Hz, profile {self.profile.name}, "
                   f"controller compiled in {compiled:.2f} s, step {1e6 * step:.0f} us, "
@@ -241,7 +238,8 @@ class RealTimeLoop:
         while True:
             reading = self._read_within(1.0)
             now = time.perf_counter()
-            fresh = all(now - reading.stamps[s] < b / 2 for s, b in self._age_bounds().items())
+            bounds = self.watchdog.age_bounds().items()
+            fresh = all(now - reading.stamps[s] < b / 2 for s, b in bounds)
             if fresh_since is None and fresh:
                 fresh_since = now  # the ages the robot keeps are sampled from here on
             if fresh_since is not None:
@@ -258,7 +256,8 @@ class RealTimeLoop:
         # the first calls after the compile still fill caches: the last half is the step
         step = float(np.median(times[WARM_UP_STEPS // 2 :]))
         self.startup = {"compile": compiled, "step_median": step, "step_times": times,
-                        "sensor_ages_max": ages, "age_bounds": self._age_bounds()}  # fmt: skip
+                        "sensor_ages_max": ages,
+                        "age_bounds": self.watchdog.age_bounds()}  # fmt: skip
         if step > STEP_SHARE * self.period:
             self.startup_warning = (
                 f"this machine steps the controller in {1e6 * step:.0f} us (median of the "
@@ -266,10 +265,6 @@ class RealTimeLoop:
                 "period: the deadline rule will trip; lower --rate or pin the loop (--pin)"
             )
         return compiled
-
-    def _age_bounds(self) -> dict[str, float]:
-        c = self.watchdog.config
-        return {"wrench": c.wrench_max_age, "joints": c.joints_max_age, "base": c.base_max_age}
 
     def _read_within(self, seconds: float):
         began = time.perf_counter()

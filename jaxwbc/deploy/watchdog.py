@@ -139,6 +139,11 @@ class Watchdog:
         self._read_failing = self._send_failing = False
         self._sent: collections.deque[float] = collections.deque(maxlen=4096)
 
+    def age_bounds(self) -> dict[str, float]:
+        """{"wrench" | "joints" | "base": the age bound of that sensor, s}."""
+        c = self.config
+        return {"wrench": c.wrench_max_age, "joints": c.joints_max_age, "base": c.base_max_age}
+
     def derive_age_bounds(self, ages: dict[str, float], margin: float) -> None:
         """Set the sensor-age bounds the config left at `None` to `margin` times the
         oldest sample seen per sensor (`ages`, s), and never below 3 periods."""
