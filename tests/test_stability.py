@@ -171,9 +171,10 @@ def test_the_operators_that_cycled_now_need_less_effort_than_with_the_fixed_admi
 # --- the real port: the plank's inertia in the reading ---------------------------------
 
 
-def _at_rest(params, seconds=2.0, dt=0.002):
+def _at_rest(params, seconds=2.0, dt=0.002, push=None):
     """The controller on the shipped model in native MuJoCo (the MJX plant's model, servos
-    and calibration, without its compile), no hand force: (readings (n, 6), tanks (n,))."""
+    and calibration, without its compile), no hand force, or `push` (N, world) at the far
+    end for the first half: (readings (n, 6), tanks (n,), oscillation indices (n,))."""
     import mujoco
 
     from jaxwbc.sim import mjx_plant
@@ -203,13 +204,21 @@ def _at_rest(params, seconds=2.0, dt=0.002):
         )  # fmt: skip
         return jaxwbc.Observation.create(wrench, data.qpos[:3], data.qpos[3:n])
 
+    end = name(mujoco.mjtObj.mjOBJ_SITE, "plank_end")
     state, reference = jaxwbc.init(params, robot, observe()), jnp.asarray(data.qpos[:n])
-    readings, tanks = [], []
-    for _ in range(round(seconds / dt)):
+    readings, tanks, indices = [], [], []
+    steps = round(seconds / dt)
+    for k in range(steps):
+        if push is not None:
+            hand = np.asarray(push, np.float64) if k < steps // 2 else np.zeros(3)
+            data.xfrc_applied[plank] = np.asarray(
+                mjx_plant.end_force_wrench(data.site_xpos[end], data.xipos[plank], hand)
+            )
         obs = observe()
         command, state, info = step(state, obs)
         readings.append(np.asarray(obs.wrench))
         tanks.append(float(info.tank_energy))
+        indices.append(float(info.oscillation_index))
         for _ in range(round(dt / h)):
             ctrl, reference = servo(
                 reference, jnp.asarray(data.qpos[:n]), command.wheel_speeds,
@@ -217,7 +226,7 @@ def _at_rest(params, seconds=2.0, dt=0.002):
             )  # fmt: skip
             data.ctrl[:] = np.asarray(ctrl)
             mujoco.mj_step(model, data)
-    return np.array(readings), np.array(tanks)
+    return np.array(readings), np.array(tanks), np.array(indices)
 
 
 @pytest.mark.parametrize("preset", ["default", "paper", "paper_twist"])
@@ -227,7 +236,7 @@ def test_at_rest_with_the_plank_every_preset_reads_nothing_and_the_tank_holds(pr
     drains. Before the load's inertia was compensated, `paper` read a sign-flipping
     force growing to 354 N on MJX and its tank filled by 5 J from nothing."""
     params = getattr(jaxwbc.Params, preset)()
-    readings, tanks = _at_rest(params)
+    readings, tanks, _ = _at_rest(params)
     force_rms = np.sqrt(np.mean(np.sum(readings[:, :3] ** 2, axis=1)))
     assert force_rms < 1.0
     np.testing.assert_allclose(tanks, float(params.tank.energy_init), rtol=0, atol=1e-6)
@@ -235,8 +244,35 @@ def test_at_rest_with_the_plank_every_preset_reads_nothing_and_the_tank_holds(pr
 
 def test_without_the_compensation_the_paper_preset_does_not_stand_still():
     """The reference for the test above: the same run with `load_compensation` off."""
-    readings, _ = _at_rest(jaxwbc.Params.paper(load_compensation=False))
+    readings, _, _ = _at_rest(jaxwbc.Params.paper(load_compensation=False))
     assert np.sqrt(np.mean(np.sum(readings[:, :3] ** 2, axis=1))) > 10.0
+
+
+@pytest.mark.parametrize("preset", ["default", "paper_twist"])
+def test_a_push_on_the_plank_leaves_the_preset_calm_and_its_tank_above_the_floor(preset):
+    """15 N on the far end for 1.5 s, then let go, on the shipped model with the plank's
+    inertia in the reading: the oscillation index stays below the evaluation's threshold
+    and the tank never goes below eps."""
+    from jaxwbc.control.oscillation import DETECTION_THRESHOLD
+
+    params = getattr(jaxwbc.Params, preset)()
+    _, tanks, indices = _at_rest(params, seconds=3.0, push=[15.0, 0.0, 0.0])
+    assert indices.max() < DETECTION_THRESHOLD
+    assert tanks.min() >= float(params.tank.energy_min) - 1e-9
+
+
+@pytest.mark.parametrize("preset", ["paper", "paper_twist"])
+def test_with_the_load_compensation_a_push_grows_into_an_oscillation(preset):
+    """The reference for the test above, and the reason `paper_twist` goes without the
+    compensation: the commanded motion it adds back is not the motion the servos make
+    within the period. `paper` keeps it (it cannot stand still without) and so cannot
+    take a push on this plant."""
+    from jaxwbc.control.oscillation import DETECTION_THRESHOLD
+
+    params = getattr(jaxwbc.Params, preset)(load_compensation=True)
+    _, tanks, indices = _at_rest(params, seconds=3.0, push=[15.0, 0.0, 0.0])
+    assert indices.max() > 100 * DETECTION_THRESHOLD
+    assert tanks.min() < float(params.tank.energy_min)  # energy the tank never held
 
 
 # --- the stress scenario and the benefit -----------------------------------------------

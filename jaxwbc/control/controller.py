@@ -185,14 +185,20 @@ class Params:
         at R2" cannot happen. The QP's cost is diagonal in wheel speeds, so the twist's
         metric is taken along the forward motion: v^2 = (r^2 / 2) (w_l^2 + w_r^2) when
         the wheels turn alike, a weight r^2 / 2 per wheel (turning is then weighted
-        r^2 / 2 per wheel rad^2 instead of the twist's 2 r^2 / L^2)."""
+        r^2 / 2 per wheel rad^2 instead of the twist's 2 r^2 / L^2).
+
+        Without `paper`'s load compensation: with the base sharing the motion this preset
+        stands still on MJX without it (2e-15 N RMS at rest), and with it a 15 N push on
+        the plank sets off a growing oscillation (index above 1000 N, the tank driven
+        below zero; `jaxwbc.control.load` says why)."""
         import numpy as np
 
         from jaxwbc.control.robot import Robot
 
         radius = float(Robot.mir100_ur10e().wheel_radius)
         weight = np.concatenate([np.full(N_WHEELS, radius * radius / 2), np.ones(N_JOINTS)])
-        return cls.paper(dtype, **{"qdot_weight": weight, **overrides})
+        twist = {"qdot_weight": weight, "load_compensation": False}
+        return cls.paper(dtype, **{**twist, **overrides})
 
     def fixed_admittance(self) -> Params:
         """These parameters with the adaptation off (alpha_a = alpha_d = 0): M = M_f and

@@ -25,6 +25,16 @@ massless plank does not, and its robot declares no load. Two choices, both measu
   [0, 1]): compensating a motion that did not happen (the robot blocked, or the drives
   saturated) would be a positive feedback of gain m / M; with the share, a robot that
   does not move gets no compensation.
+
+It holds the robot still; it does not make it stable in motion. With a 15 N push on the
+plank for 1.5 s on the shipped model, `Params.paper()` and `paper_twist` with the
+compensation grew into an oscillation (index 1300-1700 N, reading 175-200 N RMS) and drove
+the tank below zero, while `paper_twist` and the default preset without it stayed calm
+(index 1.15 N). The acceleration the servos give the load within a period is not the
+commanded one (the wheels' and joints' servos lag it), and m (a_cmd - a) enters a loop of
+gain m / M > 1. So only `paper` uses it: with W = I its motion is the arm's, which cannot
+stand still without it, and which cannot then take a push either
+(`tests/test_stability.py`). The lasting remedy is a rendered inertia above the load's.
 """
 
 from __future__ import annotations
