@@ -4,6 +4,7 @@ settings by construction, and resuming an interrupted tuning to the same result.
 from __future__ import annotations
 
 import csv
+import functools
 import math
 
 import jax
@@ -71,23 +72,95 @@ def test_loss_gradient_matches_central_differences_for_every_gain():
 
 
 def test_reparameterisation_round_trips_and_keeps_every_setting_valid():
-    spec = tune_lib.from_dict({"tune": ["beta", "eta", "inner_radius", "outer_radius"]})
+    """Every coordinate of the full space: z of the defaults maps back to them, and any z
+    at all is a valid setting (beta in (0, 1), clamps on the right side of M_f and D_f,
+    R1 < R2, W > 0)."""
+    spec = tune_lib.from_dict({"tune": list(tune_lib.TUNABLE)})
+    assert len(spec.tune) >= 12
     from jaxwbc import Params
 
     base = Params.default()
     z = tune_lib.to_unconstrained(spec, base)
     back = tune_lib.from_unconstrained(spec, jnp.asarray(z), base)
-    for name in spec.tune:
-        np.testing.assert_allclose(float(back.get(name)), float(base.get(name)), rtol=1e-12)
-    for z in np.random.default_rng(0).normal(scale=8.0, size=(50, 4)):
+    for field in ("alpha_a", "beta", "smoothing", "mass_min", "damping_max", "qdot_weight",
+                  "inner_radius", "outer_radius", "gain_safety"):  # fmt: skip
+        np.testing.assert_allclose(back.get(field), base.get(field), rtol=1e-12, err_msg=field)
+    for z in np.random.default_rng(0).normal(scale=8.0, size=(50, len(spec.tune))):
         params = tune_lib.from_unconstrained(spec, jnp.asarray(z), base)
-        params.validate()  # beta in (0, 1), eta > 0, R1 < R2 whatever z is
+        params.validate()  # raises on any field out of its range
         assert float(params.get("outer_radius")) > float(params.get("inner_radius"))
+        wheels = np.asarray(params.get("qdot_weight"))[:2]
+        assert np.all(wheels == wheels[0])  # the wheel block moves as one coordinate
+    low, high = tune_lib.start_box(spec)
+    unit = np.random.default_rng(1).uniform(size=(20, len(spec.tune)))
+    for point, z in zip(low + unit * (high - low), tune_lib.values_to_unconstrained(
+            spec, low + unit * (high - low)), strict=True):  # fmt: skip
+        params = tune_lib.from_unconstrained(spec, jnp.asarray(z), base).validate()
+        for i, name in enumerate(spec.tune):
+            expected = point[i]
+            if name == "outer_radius":  # kept 5 cm outside R1
+                expected = max(expected, point[spec.tune.index("inner_radius")] + 0.05)
+            np.testing.assert_allclose(tune_lib.coordinate_value(name, params), expected,
+                                       rtol=1e-9, err_msg=name)  # fmt: skip
+
+
+def test_the_robust_loss_is_the_mean_plus_the_cvar_of_the_worst_share():
+    """Against a plain-Python CVaR (sorted by hand) for shares that round up and down,
+    and its gradient: 1/n on every draw plus w/k on the worst k."""
+    rng = np.random.default_rng(3)
+    for n, share, weight in ((10, 0.1, 1.0), (6, 0.1, 2.0), (20, 0.25, 0.5), (7, 1.0, 1.0)):
+        spec = tune_lib.from_dict({"weights": {"cvar": weight, "cvar_share": share}})
+        losses = rng.normal(size=n) ** 2
+        k = max(1, math.ceil(share * n - 1e-9))
+        worst = sorted(losses.tolist(), reverse=True)[:k]
+        expected = sum(losses) / n + weight * sum(worst) / k
+        np.testing.assert_allclose(float(tune_lib.robust_loss(spec, jnp.asarray(losses))),
+                                   expected, rtol=1e-12)  # fmt: skip
+        gradient = np.asarray(jax.grad(functools.partial(tune_lib.robust_loss, spec))(losses))
+        expected_gradient = np.full(n, 1 / n)
+        expected_gradient[np.argsort(losses)[n - k :]] += weight / k
+        np.testing.assert_allclose(gradient, expected_gradient, rtol=1e-12)
+
+
+def test_full_space_gradient_matches_central_differences():
+    """The clamps, W blocks and the lag through `from_unconstrained`: d loss / d z against
+    central differences on the short carry."""
+    from jaxwbc.sim import loop
+    from jaxwbc.sim import scenario as scenario_lib
+    from jaxwbc.sim.plant import make_plant
+
+    spec = tune_lib.from_dict({"tune": ["mass_min", "damping_max", "wheel_weight",
+                                        "joint_weight", "smoothing"]})  # fmt: skip
+    from jaxwbc import Params
+
+    base = Params.default(alpha_a=6.0, alpha_d=15.0, beta=0.4, eta=0.3)
+    scenario = scenario_lib.loads(SHORT_CARRY)
+    plant = make_plant("kinematic")
+
+    def loss_of_z(z):
+        params = tune_lib.from_unconstrained(spec, z, base)
+        metrics = loop.rollout(scenario, params, plant, checkpoint=True)[0]
+        return metrics.effort_impulse + 10.0 * metrics.tracking_error_rms
+
+    z0 = jnp.asarray(tune_lib.values_to_unconstrained(spec, np.array([0.4, 3.0, 0.004, 1.2,
+                                                                     0.02])))  # fmt: skip
+    gradient = np.asarray(jax.jit(jax.grad(loss_of_z))(z0))
+    value = jax.jit(loss_of_z)
+    for i, name in enumerate(spec.tune):
+        h = 1e-4
+        step = jnp.zeros(len(z0)).at[i].set(h)
+        central = (float(value(z0 + step)) - float(value(z0 - step))) / (2 * h)
+        np.testing.assert_allclose(gradient[i], central, rtol=2e-3, atol=1e-6, err_msg=name)
+    assert np.count_nonzero(np.abs(gradient) > 1e-6) >= 3  # the coordinates do act
 
 
 @pytest.mark.parametrize(
     ("data", "key"),
     [({"tune": ["mass_default"]}, "tune"), ({"tune": []}, "tune"), ({"steps": 0}, "steps"),
+     ({"weights": {"cvar_share": 0.0}}, "weights.cvar_share"), ({"clip_norm": 0}, "clip_norm"),
+     ({"schedule": "step"}, "schedule"), ({"divergence": 1.0}, "divergence"),
+     ({"method": "lbfgs"}, "method"), ({"budget": -1.0}, "budget"),
+     ({"tune": ["beta"], "start": {"beta": {"low": 0.5, "high": 1.5}}}, "start.beta"),
      ({"weights": {"comfort": 1.0}}, "weights.comfort"), ({"optimizer": "lbfgs"}, "optimizer"),
      ({"learning_rate": -1.0}, "learning_rate"), ({"colour": 1}, "colour")],
 )  # fmt: skip
@@ -162,20 +235,25 @@ def test_the_evaluation_loss_gradient_matches_central_differences():
     assert_gradient_matches_central_differences(loss_of_gains, gains)
 
 
+POPULATION = tune_lib.from_dict(
+    {"scenario": "straight", "duration": 0.6, "steps": 3, "randomisations": 2,
+     "population": 3, "seed": 2, "selection_draws": 2, "held_out": 3,
+     "tune": ["alpha_a", "alpha_d", "beta", "eta"], "loss": {"effort_impulse": 0.1}}
+)  # fmt: skip
+
+
 def test_a_population_descends_each_start_on_its_own():
     from jaxwbc import Params
 
-    spec = tune_lib.from_dict({"scenario": "straight", "duration": 0.6, "steps": 1,
-                               "randomisations": 2, "population": 3, "seed": 2,
-                               "loss": {"effort_impulse": 0.1}})  # fmt: skip
+    spec = POPULATION
     base = Params.default()
     starts = tune_lib.population_starts(spec, base)
     assert starts.shape == (3, 4) and len({tuple(s) for s in starts.tolist()}) == 3
     for z in starts:  # every start is a valid setting inside its ranges
         params = tune_lib.from_unconstrained(spec, jnp.asarray(z), base).validate()
         for name, low, high in spec.start:
-            assert low - 1e-9 <= float(params.get(name)) <= high + 1e-9
-    loss_fn, _, update, optimizer = tune_lib._compiled(spec)
+            assert low - 1e-9 <= tune_lib.coordinate_value(name, params) <= high + 1e-9
+    loss_fn, _, update, optimizer, _ = tune_lib._compiled(spec)
     keys = tune_lib._keys(spec, 0, 0, spec.randomisations)
     z = jnp.asarray(starts)
     _, _, values = update(z, jax.vmap(optimizer.init)(z), keys)
@@ -211,7 +289,7 @@ def test_the_best_sweep_setting_is_the_one_of_least_tuning_loss(swept):
     from jaxwbc import Params
 
     weights = {"effort": 0.5, "tracking": 10.0, "tank": 10.0, "violation": 1e3, "faults": 1.0,
-               "tank_margin": 0.5}  # fmt: skip
+               "tank_margin": 0.5, "oscillation": 10.0}  # fmt: skip
     terms = {"jerk_rms": 100.0, "braking_impulse": 3.0, "completion_time": 0.01}
     spec = tune_lib.from_dict({"scenario": "straight", "duration": SPEC.duration,
                                "weights": weights, "loss": terms})  # fmt: skip
@@ -228,7 +306,8 @@ def test_the_best_sweep_setting_is_the_one_of_least_tuning_loss(swept):
                 + weights["violation"] * sum(value(f"violation_{b}") for b in
                                              ("safety", "inner_cylinder", "outer_cylinder",
                                               "joint_limits"))
-                + weights["faults"] * value("qp_faults"))  # fmt: skip
+                + weights["faults"] * value("qp_faults")
+                + weights["oscillation"] * max(value("oscillation_index_max") - 3, 0))  # fmt: skip
         for name, weight in terms.items():  # a run that did not finish: its duration
             loss += weight * (value(name) if math.isfinite(value(name)) else SPEC.duration)
         return loss
@@ -259,3 +338,90 @@ def test_a_sweep_of_other_runs_is_refused_naming_both(swept, change, theirs, our
     message = str(raised.value)
     assert "\n" not in message
     assert message.index(theirs) < message.index("the tuning spec runs") < message.index(ours)
+
+
+def test_the_guard_restarts_a_diverging_start_from_its_best_point_then_drops_it():
+    spec = tune_lib.from_dict({"population": 3, "restarts": 1, "divergence": 10.0})
+    z0 = np.zeros((3, 2))
+    guard = tune_lib._Guard.start(z0)
+    finite = np.ones((3, 2))
+    assert not guard.check(spec, 0, z0, np.array([1.0, 2.0, 3.0]), finite).any()
+    z1 = z0 + 1
+    reset = guard.check(spec, 1, z1, np.array([0.5, np.nan, 3.0]), finite)
+    assert reset.tolist() == [False, True, False]
+    np.testing.assert_array_equal(guard.best_z[0], z1[0])  # improved: its best moves
+    np.testing.assert_array_equal(guard.best_z[1], z0[1])  # the NaN start keeps step 0's
+    # above 10x its first loss (2): diverged again, and with one restart allowed, dropped
+    reset = guard.check(spec, 2, z1, np.array([0.4, 25.0, 3.0]), np.full((3, 2), np.nan))
+    assert reset.tolist() == [True, True, True]  # a non-finite step resets every start
+    assert guard.dropped.tolist() == [False, True, False]
+    assert [e["action"] for e in guard.events if e["start"] == 1] == [
+        "restarted from its best", "dropped"]  # fmt: skip
+    assert guard.check(spec, 3, z1, np.array([0.3, 1.0, 3.0]), finite).tolist() == [
+        False, True, False]  # a dropped start stays held  # fmt: skip
+
+
+def test_cmaes_beats_random_search_at_equal_evaluations_on_a_quadratic():
+    """The baselines' searches on a known bowl (no rollouts): CMA-ES through the cmaes
+    library must find the minimum that random search at the same count only nears."""
+    from tqdm import tqdm
+
+    from jaxwbc.sweep import search
+
+    spec = tune_lib.from_dict({"population": 8, "seed": 4})
+    centre = np.array([0.3, 0.7, 0.45, 0.6])
+
+    def losses_of(unit, index):
+        return unit, np.sum((unit - centre) ** 2, axis=1)
+
+    bar = tqdm(disable=True)
+    results = {name: search._SEARCHES[name](spec, losses_of, 480, 4, bar) for name in
+               ("cmaes", "random", "halton")}  # fmt: skip
+    best = {name: float(np.min(losses)) for name, (_, losses) in results.items()}
+    assert all(len(z) == 480 for z, _ in results.values())
+    assert best["cmaes"] < 1e-4 < best["random"] and best["cmaes"] < best["halton"]
+
+
+def test_a_tuning_with_baselines_spends_equal_compute_and_reports_restarts(tmp_path, monkeypatch):
+    """One population tuning with its baselines: a start made to fail at step 1 is
+    restarted and reported; each baseline's compute is the population's to within one
+    batch; the table's held-out losses are those of the picks recomputed on their own."""
+    spec = POPULATION
+    loss_fn, base, update, optimizer, forward = tune_lib._compiled(spec)
+    calls = []
+
+    def failing_update(z, opt_state, keys):
+        z, opt_state, values = update(z, opt_state, keys)
+        calls.append(1)
+        return z, opt_state, values.at[1].set(jnp.nan) if len(calls) == 2 else values
+
+    monkeypatch.setattr(tune_lib, "_compiled",
+                        lambda _: (loss_fn, base, failing_update, optimizer, forward))  # fmt: skip
+    report = tune_lib.tune(spec, tmp_path, progress=False, baselines=True)
+    events = report["population"]["restarts"]
+    assert len(events) == 1 and math.isnan(events[0].pop("loss"))
+    assert events == [{"step": 1, "start": 1, "action": "restarted from its best"}]
+    saved = np.load(tmp_path / "checkpoint.npz")
+    np.testing.assert_array_equal(saved["best_z"][1], tune_lib.population_starts(spec, base)[1])
+    compute = report["compute"]
+    assert compute["gradient_cost"] > 1  # a gradient rollout costs more than a forward one
+    duration = spec.duration
+    batch = spec.population * spec.randomisations * duration
+    table = report["comparison"]["methods"]
+    for name in ("halton", "random", "cmaes"):
+        assert abs(table[name]["simulated_seconds"] - compute["simulated_seconds"]) <= batch
+    rows = [line for line in (tmp_path / "comparison.md").read_text().splitlines()
+            if line.startswith("| ") and not line.startswith("| method")]  # fmt: skip
+    assert [row.split(" | ")[0][2:] for row in rows] == list(table)
+    assert list(table) == ["fixed", "paper_defaults", "gradient", "halton", "random", "cmaes"]
+    # the gradient's pick on the held-out draws, recomputed through make_loss alone
+    from jaxwbc import params_file
+
+    tuned = params_file.read(tmp_path / "tuned_params.json")
+    keys = tune_lib._keys(spec, tune_lib.HELD_OUT, 0, spec.held_out)
+    robust, (losses, _) = jax.jit(tune_lib.make_loss(spec)[1])(tuned, keys)
+    row = table["gradient"]
+    np.testing.assert_allclose(row["mean_loss"], float(np.mean(losses)), rtol=1e-9)
+    np.testing.assert_allclose(row["robust_loss"], float(robust), rtol=1e-9)
+    assert row["worst_draw"]["loss"] == pytest.approx(float(np.max(losses)), rel=1e-9)
+    assert table["fixed"]["vs_fixed"]["point"] == 1.0

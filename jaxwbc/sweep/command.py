@@ -33,7 +33,7 @@ def add_parser(add_command) -> None:
 def add_tune_parser(add_command) -> None:
     parser = add_command(
         "tune",
-        help="tune the adaptation gains by gradient through the closed loop (optax)",
+        help="tune the controller by gradient through the closed loop (optax)",
         description="Minimise operator effort + tracking error (with smooth penalties for "
         "tank depletion, CBF violations and QP faults) over a batch of operator "
         "randomisations, by gradient through the whole closed loop; checkpoints every "
@@ -48,6 +48,9 @@ def add_tune_parser(add_command) -> None:
     parser.add_argument("--sweep", metavar="DIR", default=None,
                         help="a finished sweep of the same scenario, duration and plant: "
                         "its setting of least loss (this spec's) is compared")  # fmt: skip
+    parser.add_argument("--baselines", action="store_true",
+                        help="also run a Halton sweep, random search and CMA-ES at the "
+                        "same compute, writing comparison.md (jaxwbc/sweep/search.py)")  # fmt: skip
     parser.add_argument("--no-progress", action="store_true", help="no progress bar")
     parser.set_defaults(handler=run_tune)
 
@@ -59,19 +62,31 @@ def run_tune(args: argparse.Namespace) -> int:
     from jaxwbc.sweep import tune
 
     spec = tune.load(args.spec)
-    report = tune.tune(
-        spec, args.out, resume=args.resume, sweep=args.sweep, progress=not args.no_progress
-    )
-    print(f"loss {report['loss'][0]:.4g} -> {report['loss'][-1]:.4g} over {spec.steps} steps")
+    report = tune.tune(spec, args.out, resume=args.resume, sweep=args.sweep,
+                       progress=not args.no_progress, baselines=args.baselines)  # fmt: skip
+    if report.get("loss"):
+        curve = report["loss"]
+        print(f"loss {curve[0]:.4g} -> {curve[-1]:.4g} over {spec.steps} steps")
     if "best_sweep" in report:
         best = report["best_sweep"]
         print(f"best sweep setting {best['setting']} of {best['settings']}: loss "
               f"{best['loss']:.4g}")  # fmt: skip
-    print("tuned:", ", ".join(f"{k}={v:.4g}" for k, v in report["tuned"].items()))
+    values = ", ".join(f"{k}={v:.4g}" for k, v in report["tuned"].items())
+    print(f"tuned ({report['method']}): {values}")
     for name, metrics in report["held_out"].items():
         effort, tank = metrics["effort_mean"], metrics["tank_min"]
         print(f"held out, {name}: loss {metrics['loss']:.4g}, effort {effort:.4g} N, "
               f"tank min {tank:.3g} J")  # fmt: skip
+    population = report.get("population", {"restarts": [], "ended_above_start": []})
+    for event in population["restarts"]:
+        print(f"start {event['start']} at step {event['step']} (loss {event['loss']:.4g}): "
+              f"{event['action']}")  # fmt: skip
+    if population["ended_above_start"]:
+        print("starts that ended above their initial loss:", population["ended_above_start"])
+    if "comparison" in report:
+        from jaxwbc.sweep import search
+
+        print(search.markdown(report["comparison"]), end="")
     print(f"wrote {args.out}/tuned_params.json (use: jaxwbc export --params ...)")
     return 0
 

@@ -1,33 +1,52 @@
-"""Gradient tuning of controller gains through the whole closed loop, with optax.
+"""Tuning of the controller through the whole closed loop: a population of starts
+descended by gradient (optax), with the baselines of `jaxwbc.sweep.search` beside it.
 
-The loss of a setting is the mean, over a batch of operator randomisations on one
-scenario, of
+A run's loss (`loss_of_metrics`, the one definition: the descent, the baselines and the
+ranking of a sweep by `--sweep DIR` all use it) is
 
     w_effort effort_mean + w_tracking tracking_error_rms
     + w_tank softplus((eps + tank_margin - tank_min) / tank_margin)   (tank depletion)
     + w_violation (sum of the worst CBF violations)                    (slack use)
     + w_faults qp_faults
+    + w_oscillation max(0, oscillation_index_max - 3 N)                (ringing)
     + sum over the spec's [loss] table of weight x metric (a time metric of a run that
       did not finish counts the whole duration),
 
-(`loss_of_metrics`, the one definition: the descent and the ranking of a sweep by
-`--sweep DIR` both use it), differentiated through the QP's implicit gradient and
-rematerialised per control step (`jax.checkpoint`), so memory stays bounded for 20-30 s
-rollouts. (`qp_faults` is a count: its gradient is zero; it only shows in the value.)
-Every optimiser step stays valid by construction: beta = sigmoid(z), every other tuned
-gain = softplus(z), and when both radii are tuned, R2 = R1 + softplus(z), so R1 < R2.
+and a setting's loss over a batch of operator draws is robust (`robust_loss`): the mean
+plus w_cvar times the CVaR, the mean of the worst `cvar_share` of the draws, so that a
+setting good on average but ringing with one operator in fifty loses. The gradient goes
+through the QP's implicit gradient, rematerialised per control step (`jax.checkpoint`),
+so memory stays bounded for 20-30 s rollouts. (`qp_faults` is a count: its gradient is
+zero; it only shows in the value.)
+
+The tuned coordinates (`COORDINATES`, at most 17): the four adaptation gains and the
+law's lag, the clamps of M and D as multiples of M_f and D_f, R1 and R2, the four barrier
+gains and the wheel and joint blocks of the cost weights W. Every optimiser step stays
+valid by construction (`Coordinate`: sigmoid, softplus, 1 + softplus, R2 = R1 +
+softplus). The descent is safeguarded: the gradient's global norm is clipped, the
+learning rate follows a cosine schedule to a tenth, a start whose loss is non-finite or
+above `divergence` times its first one is restarted from its best point (after
+`restarts` restarts it is dropped and held there), and every start's loss at its start
+and its end on the same selection draws is reported, with the starts that ended above.
 
 Spec (TOML), every key optional but `tune`:
 
     scenario = "straight"      # built-in name or scenario file
     plant = "kinematic"        # or "mjx"
     duration = 6.0             # s: override the scenario's duration
-    tune = ["alpha_a", "alpha_d", "beta", "eta"]
+    tune = ["alpha_a", "alpha_d", "beta", "eta"]   # names of COORDINATES
     steps = 30
-    learning_rate = 0.05       # in the unconstrained coordinates z
+    learning_rate = 0.05       # in the unconstrained coordinates z (peak of the schedule)
     optimizer = "adam"         # "adam" or "sgd"
-    randomisations = 4         # operator draws per step (a new draw every step)
+    schedule = "cosine"        # or "constant"
+    clip_norm = 1.0            # global norm of the gradient in z
+    divergence = 10.0          # restart a start above this many times its first loss
+    restarts = 2               # ... this many times, then drop it
+    randomisations = 4         # operator draws per step (new draws every step)
+    population = 1             # starts descended at once (Halton over [start.NAME])
+    selection_draws = 8        # draws on which the final starts are compared
     held_out = 8               # draws never used in training, for the final report
+    evaluation_draws = 0       # held-out draws of the final paired evaluation
     seed = 0
     [weights]
     effort = 1.0
@@ -36,17 +55,22 @@ Spec (TOML), every key optional but `tune`:
     violation = 1e3
     faults = 1.0
     tank_margin = 0.5          # J
+    oscillation = 10.0         # per N of the index above the evaluation's threshold
+    cvar = 1.0                 # weight of the CVaR ...
+    cvar_share = 0.1           # ... of this share of the worst draws
     [loss]                     # extra terms: any scalar Metrics field and its weight
     effort_impulse = 0.1
-    population = 1             # starts descended at once (Halton over [start.FIELD])
-    evaluation_draws = 0       # held-out draws of the final paired evaluation
+    [start.alpha_a]            # the box of a coordinate's starts (and of the baselines)
+    low = 0.5
+    high = 20.0
 
-Output directory: checkpoint.npz (z, optimiser state, step, loss history, written
-atomically after every step; `--resume` continues from it), tuned_params.json (loadable
-by `jaxwbc export --params`), report.json (loss curve, tuned gains, the population's
-spread, held-out metrics of the paper defaults, the best sweep setting if `--sweep DIR`
-is given (the sweep's setting of least loss, `best_sweep`), and the tuned gains),
-loss.png, and with `evaluation_draws` evaluation/ (`jaxwbc evaluate`'s files).
+Output directory: checkpoint.npz (z, optimiser state, the safeguard's state, step, loss
+history, written atomically after every step; `--resume` continues from it),
+tuned_params.json (loadable by `jaxwbc export --params`), report.json (loss curve, tuned
+values, the population's starts and ends, restarts and drops, its compute, held-out
+metrics of the paper defaults, the best sweep setting if `--sweep DIR` is given, and the
+tuned setting), loss.png, with `evaluation_draws` evaluation/ (`jaxwbc evaluate`'s
+files), and with `--baselines` comparison.json and comparison.md.
 """
 
 from __future__ import annotations
@@ -56,6 +80,7 @@ import dataclasses
 import functools
 import io
 import json
+import math
 from collections.abc import Mapping
 from pathlib import Path
 
@@ -67,20 +92,64 @@ from jaxwbc.sim.plant import DEFAULT_PLANT
 
 _KEYS = {"scenario", "plant", "duration", "tune", "steps", "learning_rate", "optimizer",
          "randomisations", "held_out", "seed", "weights", "loss", "population", "start",
-         "evaluation_draws"}  # fmt: skip
-# Where a population's starts are placed (Halton points), unless the spec's [start] says.
-START_RANGES = {
-    "alpha_a": (0.5, 20.0), "alpha_d": (0.5, 40.0), "beta": (0.05, 0.95), "eta": (0.02, 2.0),
-    "inner_radius": (0.3, 0.45), "outer_radius": (0.9, 1.2), "gain_safety": (0.5, 5.0),
-    "gain_inner_cylinder": (1.0, 10.0), "gain_outer_cylinder": (1.0, 10.0),
-    "gain_joint_limits": (1.0, 10.0),
-}  # fmt: skip
+         "evaluation_draws", "clip_norm", "schedule", "divergence", "restarts",
+         "selection_draws", "method", "budget"}  # fmt: skip
+METHODS = ("gradient", "halton", "random", "cmaes")
+GRADIENT_COST = 5.0
+"""A gradient rollout's cost in forward rollouts, for a search run alone without a
+`budget` (measured 4.6-5.3 by `benchmarks/tune_population.py` and in tunings, 2 cores,
+2026-12-17); a run with `--baselines` measures its own."""
 _WEIGHTS = {"effort": 1.0, "tracking": 10.0, "tank": 10.0, "violation": 1e3, "faults": 1.0,
-            "tank_margin": 0.5}  # fmt: skip
-TUNABLE = (
-    "alpha_a", "alpha_d", "beta", "eta", "inner_radius", "outer_radius",
-    "gain_safety", "gain_inner_cylinder", "gain_outer_cylinder", "gain_joint_limits",
-)  # fmt: skip
+            "tank_margin": 0.5, "oscillation": 10.0, "cvar": 1.0,
+            "cvar_share": 0.1}  # fmt: skip
+
+
+@dataclasses.dataclass(frozen=True)
+class Coordinate:
+    """One tuned coordinate: the `Params` field it sets, the box its starts (and the
+    baselines' search) are placed in, and the map from an unconstrained z that keeps
+    every setting valid whatever z is.
+
+    `bound` is "positive" (softplus(z)), "unit" (sigmoid(z), in (0, 1)), "above_one"
+    (1 + softplus(z)) or "outer_radius" (R1 + softplus(z) when R1 is tuned too, so
+    R1 < R2). A coordinate `relative_to` another field is a multiple of it, set on every
+    entry (the clamps of M and D as multiples of M_f and D_f: below 1 for a lower clamp,
+    above for an upper one, which is what `Params` requires). One with `entries` sets
+    those entries of a vector field (the wheel and the joint blocks of W).
+    """
+
+    field: str
+    low: float
+    high: float
+    bound: str = "positive"
+    relative_to: str | None = None
+    entries: tuple[int, ...] | None = None
+    unit: str = ""
+
+
+_WHEELS, _JOINTS = (0, 1), (2, 3, 4, 5, 6, 7)
+_M_F, _D_F = "mass_default", "damping_default"
+COORDINATES = {
+    "alpha_a": Coordinate("alpha_a", 0.5, 20.0, unit="N s^3/m^2"),
+    "alpha_d": Coordinate("alpha_d", 0.5, 40.0, unit="N s^3/m^2"),
+    "beta": Coordinate("beta", 0.05, 0.95, "unit"),
+    "eta": Coordinate("eta", 0.02, 2.0),
+    "smoothing": Coordinate("smoothing", 0.002, 0.05, unit="s"),
+    "mass_min": Coordinate("mass_min", 0.1, 0.9, "unit", _M_F, unit="x M_f"),
+    "mass_max": Coordinate("mass_max", 1.5, 6.0, "above_one", _M_F, unit="x M_f"),
+    "damping_min": Coordinate("damping_min", 0.1, 0.9, "unit", _D_F, unit="x D_f"),
+    "damping_max": Coordinate("damping_max", 1.5, 8.0, "above_one", _D_F, unit="x D_f"),
+    "inner_radius": Coordinate("inner_radius", 0.3, 0.45, unit="m"),
+    "outer_radius": Coordinate("outer_radius", 0.9, 1.2, "outer_radius", unit="m"),
+    "gain_safety": Coordinate("gain_safety", 0.5, 5.0, unit="1/s"),
+    "gain_inner_cylinder": Coordinate("gain_inner_cylinder", 1.0, 10.0, unit="1/s"),
+    "gain_outer_cylinder": Coordinate("gain_outer_cylinder", 1.0, 10.0, unit="1/s"),
+    "gain_joint_limits": Coordinate("gain_joint_limits", 1.0, 10.0, unit="1/s"),
+    "wheel_weight": Coordinate("qdot_weight", 0.0005, 0.02, entries=_WHEELS),
+    "joint_weight": Coordinate("qdot_weight", 0.5, 2.0, entries=_JOINTS),
+}
+TUNABLE = tuple(COORDINATES)
+START_RANGES = {name: (c.low, c.high) for name, c in COORDINATES.items()}
 
 
 @dataclasses.dataclass(frozen=True)
@@ -98,8 +167,16 @@ class TuneSpec:
     weights: tuple[tuple[str, float], ...] = tuple(_WEIGHTS.items())
     loss: tuple[tuple[str, float], ...] = ()  # extra terms: (Metrics field, weight)
     population: int = 1  # starts descended at once (1: from the paper defaults)
-    start: tuple[tuple[str, float, float], ...] = ()  # (field, low, high) of the starts
+    start: tuple[tuple[str, float, float], ...] = ()  # (coordinate, low, high) of the starts
     evaluation_draws: int = 0  # held-out draws of the final paired evaluation (0: none)
+    clip_norm: float = 1.0  # the gradient's global norm is clipped to this (in z)
+    schedule: str = "cosine"  # the learning rate: "cosine" (to a tenth) or "constant"
+    divergence: float = 10.0  # a start above this many times its first loss diverged
+    restarts: int = 2  # restarts from its best point before a diverging start is dropped
+    selection_draws: int = 8  # draws on which the final starts are compared
+    method: str = "gradient"  # what writes tuned_params.json: "gradient" or a baseline
+    budget: float | None = None  # simulated s of a baseline run alone (None: the
+    #   population's steps x starts x draws x duration x GRADIENT_COST)
 
     def to_json(self) -> str:
         return json.dumps(dataclasses.asdict(self), sort_keys=True)
@@ -115,11 +192,13 @@ def from_dict(data: dict, source: str = "tuning spec") -> TuneSpec:
         raise ConfigError("tune", raw, "a non-empty list of distinct fields")
     for name in raw:
         if name not in TUNABLE:
-            raise ConfigError("tune", name, f"fields among {TUNABLE}")
+            raise ConfigError("tune", name, f"coordinates among {TUNABLE}")
     weights_table = top.table("weights", _WEIGHTS)
     weights = {key: weights_table.number(key, default, ge=0) for key, default in _WEIGHTS.items()}
     if weights["tank_margin"] <= 0:
         raise ConfigError("weights.tank_margin", weights["tank_margin"], "must be > 0 (J)")
+    if not 0 < weights["cvar_share"] <= 1:
+        raise ConfigError("weights.cvar_share", weights["cvar_share"], "must be in (0, 1]")
     duration = top.get("duration", TuneSpec.duration)
     from jaxwbc.sim.metrics import Metrics
 
@@ -138,6 +217,13 @@ def from_dict(data: dict, source: str = "tuning spec") -> TuneSpec:
             low, high = bounds.number("low", low), bounds.number("high", high)
             if not low < high:
                 raise ConfigError(f"start.{name}.high", high, f"must be > low = {low}")
+            bound = COORDINATES[name].bound
+            if bound == "unit" and not 0 < low < high < 1:
+                raise ConfigError(f"start.{name}", [low, high], "must lie inside (0, 1)")
+            if bound == "above_one" and low <= 1:
+                raise ConfigError(f"start.{name}.low", low, "must be > 1")
+            if bound == "positive" and low <= 0:
+                raise ConfigError(f"start.{name}.low", low, "must be > 0")
         start.append((name, low, high))
     return TuneSpec(
         scenario=top.string("scenario", TuneSpec.scenario),
@@ -155,6 +241,13 @@ def from_dict(data: dict, source: str = "tuning spec") -> TuneSpec:
         population=population,
         start=tuple(start),
         evaluation_draws=top.integer("evaluation_draws", 0, ge=0),
+        clip_norm=top.number("clip_norm", TuneSpec.clip_norm, gt=0),
+        schedule=top.choice("schedule", TuneSpec.schedule, ("cosine", "constant")),
+        divergence=top.number("divergence", TuneSpec.divergence, gt=1),
+        restarts=top.integer("restarts", TuneSpec.restarts, ge=0),
+        selection_draws=top.integer("selection_draws", TuneSpec.selection_draws, ge=1),
+        method=top.choice("method", TuneSpec.method, METHODS),
+        budget=top.optional_number("budget", gt=0),
     )
 
 
@@ -171,18 +264,56 @@ def _softplus_inverse(y):
     return y + np.log(-np.expm1(-y))
 
 
+def coordinate_value(name: str, params) -> float:
+    """The value of coordinate `name` in `params` (a multiple for a relative one: that of
+    the first entry)."""
+    coordinate = COORDINATES[name]
+    value = np.asarray(params.get(coordinate.field), np.float64)
+    if coordinate.relative_to is not None:
+        return float(value.reshape(-1)[0] / np.asarray(params.get(coordinate.relative_to))[0])
+    if coordinate.entries is not None:
+        return float(value[coordinate.entries[0]])
+    return float(value)
+
+
+def _z_of_value(spec: TuneSpec, name: str, value: float, inner_radius: float) -> float:
+    bound = COORDINATES[name].bound
+    if bound == "unit":
+        return float(np.log(value / (1 - value)))
+    if bound == "above_one":
+        return float(_softplus_inverse(max(value - 1, 1e-6)))
+    if bound == "outer_radius" and "inner_radius" in spec.tune:
+        return float(_softplus_inverse(value - inner_radius))
+    return float(_softplus_inverse(max(value, 1e-6)))
+
+
 def to_unconstrained(spec: TuneSpec, params) -> np.ndarray:
-    """z such that `from_unconstrained(spec, z, params)` returns `params`' tuned gains."""
-    z = []
-    for name in spec.tune:
-        value = float(params.get(name))
-        if name == "beta":
-            z.append(np.log(value / (1 - value)))
-        elif name == "outer_radius" and "inner_radius" in spec.tune:
-            z.append(_softplus_inverse(value - float(params.get("inner_radius"))))
-        else:
-            z.append(_softplus_inverse(max(value, 1e-6)))
-    return np.asarray(z)
+    """z such that `from_unconstrained(spec, z, params)` returns `params`' tuned values."""
+    inner = coordinate_value("inner_radius", params)
+    return np.asarray([_z_of_value(spec, n, coordinate_value(n, params), inner)
+                       for n in spec.tune])  # fmt: skip
+
+
+def values_to_unconstrained(spec: TuneSpec, values: np.ndarray) -> np.ndarray:
+    """(..., tuned) z of coordinate values (a box point of the starts or the baselines)."""
+    values = np.asarray(values, np.float64)
+    flat = values.reshape(-1, len(spec.tune))
+    inner = spec.tune.index("inner_radius") if "inner_radius" in spec.tune else None
+    z = np.empty_like(flat)
+    for row, point in enumerate(flat):
+        if inner is not None and "outer_radius" in spec.tune:
+            outer = spec.tune.index("outer_radius")
+            point = point.copy()
+            point[outer] = max(point[outer], point[inner] + 0.05)
+        r1 = point[inner] if inner is not None else 0.0
+        z[row] = [_z_of_value(spec, n, v, r1) for n, v in zip(spec.tune, point, strict=True)]
+    return z.reshape(values.shape)
+
+
+def start_box(spec: TuneSpec) -> tuple[np.ndarray, np.ndarray]:
+    """(low, high) of the coordinates' boxes: where starts and the baselines search."""
+    return (np.array([low for _, low, _ in spec.start]),
+            np.array([high for _, _, high in spec.start]))  # fmt: skip
 
 
 def population_starts(spec: TuneSpec, params) -> np.ndarray:
@@ -192,34 +323,40 @@ def population_starts(spec: TuneSpec, params) -> np.ndarray:
         return to_unconstrained(spec, params)[None, :]
     from jaxwbc.sweep.spec import halton
 
+    low, high = start_box(spec)
     unit = halton(spec.population, len(spec.tune), spec.seed)
-    starts = []
-    for row in unit:
-        values = {
-            name: low + u * (high - low)
-            for (name, low, high), u in zip(spec.start, row, strict=True)
-        }
-        if "inner_radius" in values and "outer_radius" in values:
-            values["outer_radius"] = max(values["outer_radius"], values["inner_radius"] + 0.05)
-        starts.append(to_unconstrained(spec, params.replace(**values)))
-    return np.stack(starts)
+    return values_to_unconstrained(spec, low + unit * (high - low))
 
 
 def from_unconstrained(spec: TuneSpec, z, params):
-    """`params` with the tuned gains set from z: always a valid setting."""
+    """`params` with the tuned coordinates set from z: always a valid setting."""
     import jax
     import jax.numpy as jnp
 
+    dtype = params.admittance.alpha_a.dtype
     values = {}
     for i, name in enumerate(spec.tune):
-        if name == "beta":
+        bound = COORDINATES[name].bound
+        if bound == "unit":
             values[name] = jax.nn.sigmoid(z[i])
+        elif bound == "above_one":
+            values[name] = 1 + jax.nn.softplus(z[i])
         else:
             values[name] = jax.nn.softplus(z[i])
     if "outer_radius" in values and "inner_radius" in values:
         values["outer_radius"] = values["inner_radius"] + values["outer_radius"]
-    dtype = params.admittance.alpha_a.dtype
-    return params.replace(**{k: jnp.asarray(v, dtype) for k, v in values.items()})
+    fields = {}
+    for name, value in values.items():
+        coordinate = COORDINATES[name]
+        value = jnp.asarray(value, dtype)
+        if coordinate.relative_to is not None:
+            fields[coordinate.field] = value * params.get(coordinate.relative_to)
+        elif coordinate.entries is not None:
+            current = fields.get(coordinate.field, params.get(coordinate.field))
+            fields[coordinate.field] = current.at[jnp.asarray(coordinate.entries)].set(value)
+        else:
+            fields[coordinate.field] = value
+    return params.replace(**fields)
 
 
 # --- loss ----------------------------------------------------------------------------
@@ -227,8 +364,9 @@ def from_unconstrained(spec: TuneSpec, z, params):
 
 def loss_of_metrics(spec: TuneSpec, metrics: Mapping, energy_min, duration):
     """The loss of runs from their metrics: the module docstring's sum plus the spec's
-    `[loss]` terms. The one definition of the loss: the descent applies it to a rollout's
-    `Metrics` (traced), `best_sweep` to a sweep's results.csv columns (elementwise).
+    `[loss]` terms. The one definition of a run's loss: the descent applies it to a
+    rollout's `Metrics` (traced), `best_sweep` to a sweep's results.csv columns
+    (elementwise), and `robust_loss` combines it over draws.
 
     Args:
         spec: the tuning spec (its `weights` and `loss`).
@@ -242,6 +380,8 @@ def loss_of_metrics(spec: TuneSpec, metrics: Mapping, energy_min, duration):
     import jax
     import jax.numpy as jnp
 
+    from jaxwbc.control.oscillation import DETECTION_THRESHOLD
+
     w = dict(spec.weights)
     get = lambda name: jnp.asarray(metrics[name])  # noqa: E731
     dtype = get("effort_mean").dtype
@@ -249,9 +389,13 @@ def loss_of_metrics(spec: TuneSpec, metrics: Mapping, energy_min, duration):
                     ("safety", "inner_cylinder", "outer_cylinder", "joint_limits"))  # fmt: skip
     margin = w["tank_margin"]
     depletion = jax.nn.softplus((energy_min + margin - get("tank_min")) / margin)
+    # the observer's index above the evaluation's threshold: a draw that rings pays for
+    # every newton of it, so one operator in fifty who shakes the plank shows in the loss
+    ringing = jnp.maximum(get("oscillation_index_max").astype(dtype) - DETECTION_THRESHOLD, 0)
     loss = (w["effort"] * get("effort_mean") + w["tracking"] * get("tracking_error_rms")
             + w["tank"] * depletion + w["violation"] * violation
-            + w["faults"] * get("qp_faults").astype(dtype))  # fmt: skip
+            + w["faults"] * get("qp_faults").astype(dtype)
+            + w["oscillation"] * ringing)  # fmt: skip
     for name, weight in spec.loss:
         value = get(name).astype(dtype)
         # not finished (inf) counts as the whole run; a never-entered stop as 0
@@ -260,11 +404,27 @@ def loss_of_metrics(spec: TuneSpec, metrics: Mapping, energy_min, duration):
     return loss
 
 
+def robust_loss(spec: TuneSpec, losses):
+    """The loss of a setting over draws, `losses` (..., draws): their mean plus `cvar`
+    times their CVaR, the mean of the worst `cvar_share` of them (at least one), so that
+    a setting good on average but bad with a few operators loses."""
+    import jax.numpy as jnp
+
+    w = dict(spec.weights)
+    n = losses.shape[-1]
+    worst = jnp.sort(losses, axis=-1)[..., n - cvar_count(spec, n) :]
+    return jnp.mean(losses, axis=-1) + w["cvar"] * jnp.mean(worst, axis=-1)
+
+
+def cvar_count(spec: TuneSpec, draws: int) -> int:
+    """How many of `draws` losses the CVaR averages."""
+    return max(1, math.ceil(dict(spec.weights)["cvar_share"] * draws - 1e-9))
+
+
 def make_loss(spec: TuneSpec):
     """(loss(z, keys), loss_of_params(params, keys), paper defaults): each returns
-    (the mean loss over the keys' operators, their metrics)."""
+    (the robust loss over the keys' operators, (each draw's loss, their metrics))."""
     import jax
-    import jax.numpy as jnp
 
     from jaxwbc.control.controller import Params
     from jaxwbc.sim import loop
@@ -279,7 +439,7 @@ def make_loss(spec: TuneSpec):
 
     def loss_of_params(params, keys):
         losses, metrics = jax.vmap(lambda key: one(params, key))(keys)
-        return jnp.mean(losses), metrics
+        return robust_loss(spec, losses), (losses, metrics)
 
     def loss(z, keys):
         return loss_of_params(from_unconstrained(spec, z, base), keys)
@@ -297,6 +457,10 @@ def _scenario_and_plant(spec: TuneSpec):
     return scenario, make_plant(spec.plant)
 
 
+# key streams: training draws, held-out draws, selection draws, the baselines' draws
+TRAIN, HELD_OUT, SELECTION, SEARCH = 0, 1, 2, 3
+
+
 def _keys(spec: TuneSpec, purpose: int, index: int, count: int):
     import jax
 
@@ -305,25 +469,31 @@ def _keys(spec: TuneSpec, purpose: int, index: int, count: int):
 
 
 def _optimizer(spec: TuneSpec):
+    """Clipped (global norm, in z) then Adam or SGD on the spec's schedule."""
     import optax
 
-    if spec.optimizer == "sgd":
-        return optax.sgd(spec.learning_rate)
-    return optax.adam(spec.learning_rate)
+    rate = spec.learning_rate
+    if spec.schedule == "cosine":
+        rate = optax.cosine_decay_schedule(spec.learning_rate, spec.steps, alpha=0.1)
+    step = optax.sgd(rate) if spec.optimizer == "sgd" else optax.adam(rate)
+    return optax.chain(optax.clip_by_global_norm(spec.clip_norm), step)
 
 
-def _save_checkpoint(path: Path, spec: TuneSpec, z, opt_state, step, history) -> None:
+def _save_checkpoint(path: Path, spec: TuneSpec, z, opt_state, step, history, guard) -> None:
     import jax
 
     leaves = jax.tree.leaves(opt_state)
     optimiser = {f"opt_{i}": np.asarray(leaf) for i, leaf in enumerate(leaves)}
     files.atomic_savez(path, spec=np.asarray(spec.to_json()), z=np.asarray(z), step=step,
-                       history=np.asarray(history, np.float64), **optimiser)  # fmt: skip
+                       history=np.asarray(history, np.float64),
+                       guard=np.asarray(json.dumps(guard.to_json())), best_z=guard.best_z,
+                       **optimiser)  # fmt: skip
 
 
 @functools.cache
 def _compiled(spec: TuneSpec):
-    """(loss, base params, jitted update, optimizer): one compile per spec and process."""
+    """(loss, base params, jitted update, optimizer, jitted forward): one compile per spec
+    and process."""
     import jax
 
     loss_fn, _, base = make_loss(spec)
@@ -336,7 +506,65 @@ def _compiled(spec: TuneSpec):
 
     # every start of the population takes its own step on the same draws
     update = jax.jit(jax.vmap(one, in_axes=(0, 0, None)))
-    return loss_fn, base, update, optimizer
+    # the robust loss and each draw's loss of a batch of settings (no gradient)
+    forward = jax.jit(jax.vmap(lambda z, keys: (lambda r: (r[0], r[1][0]))(loss_fn(z, keys)),
+                               in_axes=(0, None)))  # fmt: skip
+    return loss_fn, base, update, optimizer, forward
+
+
+@dataclasses.dataclass
+class _Guard:
+    """The population's safeguard: each start's best point and loss so far, its first
+    loss, its restarts, whether it was dropped, and what happened (the report's log)."""
+
+    best_z: np.ndarray
+    best_loss: np.ndarray
+    first_loss: np.ndarray
+    restarts: np.ndarray
+    dropped: np.ndarray
+    events: list
+
+    @classmethod
+    def start(cls, z) -> _Guard:
+        n = len(z)
+        return cls(np.array(z, np.float64), np.full(n, np.inf), np.full(n, np.nan),
+                   np.zeros(n, np.int64), np.zeros(n, bool), [])  # fmt: skip
+
+    def to_json(self) -> dict:
+        return {"best_loss": self.best_loss.tolist(), "first_loss": self.first_loss.tolist(),
+                "restarts": self.restarts.tolist(), "dropped": self.dropped.tolist(),
+                "events": self.events}  # fmt: skip
+
+    @classmethod
+    def from_saved(cls, saved) -> _Guard:
+        data = json.loads(str(saved["guard"]))
+        return cls(np.asarray(saved["best_z"]), np.asarray(data["best_loss"], np.float64),
+                   np.asarray(data["first_loss"], np.float64),
+                   np.asarray(data["restarts"], np.int64), np.asarray(data["dropped"], bool),
+                   data["events"])  # fmt: skip
+
+    def check(self, spec: TuneSpec, step: int, z_before, value, z_after) -> np.ndarray:
+        """Record the step's losses (of `z_before`); return the starts to reset to their
+        best point: a non-finite loss or step, or a loss above `divergence` times the
+        start's first one. A start reset more than `restarts` times is dropped (held at
+        its best point from then on)."""
+        value = np.asarray(value, np.float64)
+        first = np.isnan(self.first_loss)
+        self.first_loss[first] = value[first]
+        improved = np.isfinite(value) & (value < self.best_loss) & ~self.dropped
+        self.best_loss[improved] = value[improved]
+        self.best_z[improved] = np.asarray(z_before)[improved]
+        bad = ~np.isfinite(value) | ~np.all(np.isfinite(np.asarray(z_after)), axis=1)
+        bad |= value > spec.divergence * np.abs(self.first_loss)
+        bad &= ~self.dropped
+        for i in np.flatnonzero(bad):
+            self.restarts[i] += 1
+            drop = self.restarts[i] > spec.restarts
+            self.dropped[i] |= drop
+            action = "dropped" if drop else "restarted from its best"
+            self.events.append({"step": step, "start": int(i), "loss": float(value[i]),
+                                "action": action})  # fmt: skip
+        return bad | self.dropped
 
 
 def tune(
@@ -346,20 +574,71 @@ def tune(
     resume: bool = False,
     sweep: str | None = None,
     progress: bool = True,
+    baselines: bool = False,
 ) -> dict:
-    """Run (or continue) a tuning; write the outputs (module docstring); return the report."""
+    """Run (or continue) a tuning; write the outputs (module docstring); return the report.
+
+    The spec's `method` writes tuned_params.json: the gradient population, or a baseline
+    of `jaxwbc.sweep.search` run alone with `budget`. With `baselines`, the population and
+    every baseline run at the population's compute and their comparison is written.
+    """
+    import jax
+
+    from jaxwbc.sweep import search
+
+    out = Path(out)
+    swept = None if sweep is None else best_sweep(spec, sweep)
+    if baselines or spec.method == "cmaes":
+        search.require_cmaes()
+    out.mkdir(parents=True, exist_ok=True)
+    provenance.record(out, "tune", spec_text=spec.to_json(), devices=len(jax.devices()))
+    base = _compiled(spec)[1]
+    report, history, gradient = {}, [], None
+    if spec.method == "gradient" or baselines:
+        report, gradient, history = _descend(spec, out, resume, progress)
+    picks = {}
+    if baselines:
+        report["comparison"], picks = search.compare(spec, out, report, gradient,
+                                                     progress=progress)  # fmt: skip
+    elif spec.method != "gradient":
+        rollouts = spec.steps * spec.population * spec.randomisations * GRADIENT_COST
+        budget = spec.budget or rollouts * _duration(spec.scenario, spec.duration)
+        row = search.search(spec, spec.method, budget, progress=progress)
+        picks[spec.method] = row.pop("params")
+        report["compute"] = row
+    tuned = gradient if spec.method == "gradient" else picks[spec.method]
+    params_file.write(out / "tuned_params.json", tuned)
+    report["method"] = spec.method
+    report["tuned"] = {n: coordinate_value(n, tuned) for n in spec.tune}
+    candidates = {"paper_defaults": base}
+    if swept is not None:
+        candidates["best_sweep"] = swept[0]
+        report["best_sweep"] = swept[1]
+    if gradient is not None and spec.method != "gradient":
+        candidates["gradient"] = gradient
+    candidates["tuned"] = tuned
+    report["held_out"] = _held_out(spec, make_loss(spec)[1], candidates)
+    if spec.evaluation_draws:
+        report["evaluation"] = _evaluation(spec, out, candidates)
+    files.atomic_write(out / "report.json", json.dumps(report, indent=1))
+    if history:
+        _plot_loss(out / "loss.png", history)
+    return report
+
+
+def _descend(spec: TuneSpec, out: Path, resume: bool, progress: bool):
+    """The gradient population, checkpointed every step: (report, its pick, history)."""
+    import time
+
     import jax
     import jax.numpy as jnp
     from tqdm import tqdm
 
-    out = Path(out)
-    swept = None if sweep is None else best_sweep(spec, sweep)
-    out.mkdir(parents=True, exist_ok=True)
-    provenance.record(out, "tune", spec_text=spec.to_json(), devices=len(jax.devices()))
-    _, base, update, optimizer = _compiled(spec)
+    _, base, update, optimizer, forward = _compiled(spec)
     z = jnp.asarray(population_starts(spec, base))
+    starts = np.asarray(z)
     opt_state = jax.vmap(optimizer.init)(z)
-    step, history = 0, []
+    step, history, guard, seconds = 0, [], _Guard.start(starts), 0.0
     checkpoint = out / "checkpoint.npz"
     if checkpoint.exists():
         if not resume:
@@ -373,45 +652,88 @@ def tune(
             treedef, [jnp.asarray(saved[f"opt_{i}"]) for i in range(treedef.num_leaves)]
         )
         step, history = int(saved["step"]), list(saved["history"])
+        guard = _Guard.from_saved(saved)
 
     bar = tqdm(total=spec.steps, initial=step, unit="step", disable=not progress)
+    step_seconds = []
     while step < spec.steps:
-        z, opt_state, value = update(z, opt_state, _keys(spec, 0, step, spec.randomisations))
+        began = time.perf_counter()
+        z_after, state_after, value = update(
+            z, opt_state, _keys(spec, TRAIN, step, spec.randomisations)
+        )
+        value = np.asarray(value, np.float64)
+        step_seconds.append(time.perf_counter() - began)
+        reset = guard.check(spec, step, z, value, z_after)
+        if reset.any():
+            fresh = jax.vmap(optimizer.init)(jnp.asarray(guard.best_z))
+            keep = jnp.asarray(~reset)
+            z_after = jnp.where(keep[:, None], z_after, jnp.asarray(guard.best_z))
+            state_after = jax.tree.map(functools.partial(_where_rows, keep), state_after, fresh)
+        z, opt_state = z_after, state_after
         step += 1
-        history.append(np.asarray(value, np.float64).tolist())
-        _save_checkpoint(checkpoint, spec, z, opt_state, step, history)
+        history.append(value.tolist())
+        _save_checkpoint(checkpoint, spec, z, opt_state, step, history, guard)
         bar.update(1)
-        bar.set_postfix(loss=f"{float(np.min(value)):.4g}")
+        bar.set_postfix(loss=f"{float(np.nanmin(value)):.4g}")
     bar.close()
+    seconds = float(np.sum(step_seconds))
 
-    final = np.asarray(history[-1]) if history else np.zeros(len(z))
-    best = int(np.argmin(final))
+    # every start, where it began and where it ended, on the same selection draws
+    selection_keys = _keys(spec, SELECTION, 0, spec.selection_draws)
+    initial_loss = np.asarray(forward(jnp.asarray(starts), selection_keys)[0], np.float64)
+    began = time.perf_counter()  # the second call: compiled, so a forward pass's cost
+    final_loss = np.asarray(forward(z, selection_keys)[0], np.float64)
+    forward_seconds = time.perf_counter() - began
+    finite = np.where(np.isfinite(final_loss), final_loss, np.inf)
+    best = int(np.argmin(finite))
     tuned = from_unconstrained(spec, z[best], base).validate()
-    params_file.write(out / "tuned_params.json", tuned)
-    curve = [float(np.min(losses)) for losses in history]
-    report = {"loss": curve, "tuned": {n: float(tuned.get(n)) for n in spec.tune}}
+    curve = [float(np.nanmin(losses)) for losses in history]
+    report = {"loss": curve, "tuned": {n: coordinate_value(n, tuned) for n in spec.tune}}
+    above = [int(i) for i in np.flatnonzero(~(final_loss <= initial_loss))]
+    report["population"] = {
+        "starts": spec.population,
+        "best_start": best,
+        "selection_loss": {"initial": initial_loss.tolist(), "final": final_loss.tolist()},
+        "ended_above_start": above,
+        "restarts": guard.events,
+        "dropped": [int(i) for i in np.flatnonzero(guard.dropped)],
+    }  # fmt: skip
     if spec.population > 1:
         optima = [from_unconstrained(spec, z[i], base) for i in range(len(z))]
-        report["population"] = {
-            "starts": spec.population,
-            "best_start": best,
-            "final_loss": {"min": float(final.min()), "median": float(np.median(final)),
-                           "max": float(final.max())},
-            "optima": {n: {"min": float(min(o.get(n) for o in optima)),
-                           "median": float(np.median([float(o.get(n)) for o in optima])),
-                           "max": float(max(o.get(n) for o in optima))} for n in spec.tune},
-        }  # fmt: skip
-    candidates = {"paper_defaults": base}
-    if swept is not None:
-        candidates["best_sweep"] = swept[0]
-        report["best_sweep"] = swept[1]
-    candidates["tuned"] = tuned
-    report["held_out"] = _held_out(spec, make_loss(spec)[1], candidates)
-    if spec.evaluation_draws:
-        report["evaluation"] = _evaluation(spec, out, candidates)
-    files.atomic_write(out / "report.json", json.dumps(report, indent=1))
-    _plot_loss(out / "loss.png", history)
-    return report
+        values = {n: [coordinate_value(n, o) for o in optima] for n in spec.tune}
+        report["population"]["optima"] = {
+            n: {"min": min(v), "median": float(np.median(v)), "max": max(v)}
+            for n, v in values.items()
+        }
+    report["compute"] = _compute(spec, step_seconds, forward_seconds, seconds)
+    return report, tuned, history
+
+
+def _where_rows(keep, new, old):
+    """`new` where `keep` (one flag per start, the leading axis), else `old`."""
+    import jax.numpy as jnp
+
+    return jnp.where(keep.reshape((-1,) + (1,) * (new.ndim - 1)), new, old)
+
+
+def _compute(spec: TuneSpec, step_seconds, forward_seconds: float, seconds: float) -> dict:
+    """The gradient population's compute in simulated seconds: every rollout's duration,
+    a gradient pass at its cost relative to a forward pass measured in this run (a step's
+    wall time per rollout over the selection's), and the two selection passes."""
+    duration = _duration(spec.scenario, spec.duration)
+    per_gradient = (np.median(step_seconds[1:] or step_seconds or [np.nan])
+                    / (spec.population * spec.randomisations))  # fmt: skip
+    per_forward = forward_seconds / (spec.population * spec.selection_draws)
+    ratio = float(per_gradient / per_forward) if per_forward > 0 else float("nan")
+    gradient_runs = spec.steps * spec.population * spec.randomisations
+    forward_runs = 2 * spec.population * spec.selection_draws
+    return {
+        "gradient_cost": ratio,  # one gradient rollout in forward rollouts
+        "gradient_rollouts": gradient_runs,
+        "forward_rollouts": forward_runs,
+        "simulated_seconds": float(duration * (gradient_runs * ratio + forward_runs)),
+        "wall_seconds": seconds + 2 * forward_seconds,
+    }
 
 
 def best_sweep(spec: TuneSpec, sweep: str | Path):
@@ -476,15 +798,16 @@ def _read_columns(path: Path, settings: int) -> dict[str, np.ndarray]:
 
 
 def _held_out(spec: TuneSpec, loss_of_params, candidates: dict) -> dict:
-    """Loss and mean metrics of each {name: Params} on draws never used in training."""
+    """Robust loss, worst draw and mean metrics of each {name: Params} on draws never
+    used in training."""
     import jax
 
-    keys = _keys(spec, 1, 0, spec.held_out)
+    keys = _keys(spec, HELD_OUT, 0, spec.held_out)
     evaluate = jax.jit(lambda params: loss_of_params(params, keys))
     result = {}
     for name, params in candidates.items():
-        loss, metrics = evaluate(params)
-        result[name] = {"loss": float(loss)} | {
+        loss, (losses, metrics) = evaluate(params)
+        result[name] = {"loss": float(loss), "worst_draw_loss": float(np.max(losses))} | {
             field: float(np.mean(value)) for field, value in metrics._asdict().items()
             if np.ndim(value) == 1
         }  # fmt: skip
