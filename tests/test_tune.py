@@ -364,8 +364,6 @@ def test_the_guard_restarts_a_diverging_start_from_its_best_point_then_drops_it(
 def test_cmaes_beats_random_search_at_equal_evaluations_on_a_quadratic():
     """The baselines' searches on a known bowl (no rollouts): CMA-ES through the cmaes
     library must find the minimum that random search at the same count only nears."""
-    from tqdm import tqdm
-
     from jaxwbc.sweep import search
 
     spec = tune_lib.from_dict({"population": 8, "seed": 4})
@@ -374,8 +372,7 @@ def test_cmaes_beats_random_search_at_equal_evaluations_on_a_quadratic():
     def losses_of(unit, index):
         return unit, np.sum((unit - centre) ** 2, axis=1)
 
-    bar = tqdm(disable=True)
-    results = {name: search._SEARCHES[name](spec, losses_of, 480, 4, bar) for name in
+    results = {name: search._SEARCHES[name](spec, losses_of, 480, 4) for name in
                ("cmaes", "random", "halton")}  # fmt: skip
     best = {name: float(np.min(losses)) for name, (_, losses) in results.items()}
     assert all(len(z) == 480 for z, _ in results.values())

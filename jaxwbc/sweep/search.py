@@ -69,11 +69,12 @@ def search(spec: tune_lib.TuneSpec, name: str, budget: float, *, progress=True) 
             chunk = z[begin : begin + spec.population]
             padded = np.concatenate([chunk, np.repeat(chunk[-1:], spec.population - len(chunk), 0)])
             values.append(np.asarray(forward(jnp.asarray(padded), keys)[0])[: len(chunk)])
+            bar.update(len(chunk))
         return z, np.concatenate(values)
 
     began = time.perf_counter()
     bar = tqdm(total=settings, unit="setting", desc=name, disable=not progress)
-    z, losses = _SEARCHES[name](spec, losses_of, settings, len(low), bar)
+    z, losses = _SEARCHES[name](spec, losses_of, settings, len(low))
     bar.close()
     finite = np.where(np.isfinite(losses), losses, np.inf)
     best = z[np.argsort(finite)[: spec.population]]
@@ -97,22 +98,18 @@ def require_cmaes() -> None:
                           "pip install 'jaxwbc[tune]'") from None  # fmt: skip
 
 
-def _halton(spec, losses_of, settings, dimensions, bar):
+def _halton(spec, losses_of, settings, dimensions):
     from jaxwbc.sweep.spec import halton
 
-    z, losses = losses_of(halton(settings, dimensions, spec.seed + 1), 0)
-    bar.update(settings)
-    return z, losses
+    return losses_of(halton(settings, dimensions, spec.seed + 1), 0)
 
 
-def _random(spec, losses_of, settings, dimensions, bar):
+def _random(spec, losses_of, settings, dimensions):
     rng = np.random.default_rng(spec.seed + 2)
-    z, losses = losses_of(rng.uniform(size=(settings, dimensions)), 0)
-    bar.update(settings)
-    return z, losses
+    return losses_of(rng.uniform(size=(settings, dimensions)), 0)
 
 
-def _cmaes(spec, losses_of, settings, dimensions, bar):
+def _cmaes(spec, losses_of, settings, dimensions):
     """CMA-ES over the unit box (its bounds handling), started at the box's centre with a
     step of a quarter of it; each generation is one batch on fresh draws."""
     from cmaes import CMA
@@ -131,7 +128,6 @@ def _cmaes(spec, losses_of, settings, dimensions, bar):
         optimizer.tell(list(zip(unit, told, strict=True)))
         every_z.append(z)
         every_loss.append(losses)
-        bar.update(size)
     return np.concatenate(every_z), np.concatenate(every_loss)
 
 

@@ -45,6 +45,10 @@ Spec (TOML), every key optional but `tune`:
     randomisations = 4         # operator draws per step (new draws every step)
     population = 1             # starts descended at once (Halton over [start.NAME])
     selection_draws = 8        # draws on which the final starts are compared
+    method = "gradient"        # what writes tuned_params.json: "gradient", or a baseline
+                               # of jaxwbc.sweep.search ("halton", "random", "cmaes")
+    budget = 1e5               # simulated s of a baseline run alone (default: the
+                               # population's compute at GRADIENT_COST)
     held_out = 8               # draws never used in training, for the final report
     evaluation_draws = 0       # held-out draws of the final paired evaluation
     seed = 0
