@@ -17,7 +17,7 @@ from jaxwbc.sweep import tune as tune_lib
 
 SPEC = tune_lib.from_dict(
     {"scenario": "straight", "duration": 1.2, "steps": 4, "randomisations": 2,
-     "held_out": 2, "learning_rate": 0.2, "seed": 1}
+     "held_out": 2, "learning_rate": 0.2, "seed": 1, "method": "gradient"}
 )  # fmt: skip
 GAINS = ("alpha_a", "alpha_d", "beta", "eta")
 SHORT_CARRY = """
@@ -237,7 +237,7 @@ def test_the_evaluation_loss_gradient_matches_central_differences():
 
 POPULATION = tune_lib.from_dict(
     {"scenario": "straight", "duration": 0.6, "steps": 3, "randomisations": 2,
-     "population": 3, "seed": 2, "selection_draws": 2, "held_out": 3,
+     "population": 3, "seed": 2, "selection_draws": 2, "held_out": 3, "method": "gradient",
      "tune": ["alpha_a", "alpha_d", "beta", "eta"], "loss": {"effort_impulse": 0.1}}
 )  # fmt: skip
 

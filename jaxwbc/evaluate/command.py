@@ -1,4 +1,4 @@
-"""`jaxwbc evaluate` (jax is imported when it runs)."""
+"""`jaxwbc evaluate`: its options, and the handler that runs it."""
 
 from __future__ import annotations
 

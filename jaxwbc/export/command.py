@@ -1,4 +1,4 @@
-"""`jaxwbc export`: write the controller artifact (jax is imported when it runs)."""
+"""`jaxwbc export`: write the controller artifact."""
 
 from __future__ import annotations
 

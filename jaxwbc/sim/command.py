@@ -15,9 +15,10 @@ def add_parser(add_command) -> None:
         "simulate",
         help="closed-loop simulation of a scenario: default vs fixed admittance",
         description="Run a scenario (a TOML file, or a built-in name: corridor, obstacle, "
-        "outreach, straight; default corridor) with the paper's default parameters and "
-        "with the fixed admittance (M_f = 4 kg, D_f = 20 N s/m) side by side; print the "
-        "metrics and write timeseries.npz, metrics.json and PNG figures to --out.",
+        "outreach, straight, shuttle, impulse, stress; default corridor) with the paper's "
+        "default parameters and with the fixed admittance (M_f = 4 kg, D_f = 20 N s/m) "
+        "side by side; print the metrics and write timeseries.npz, metrics.json and PNG "
+        "figures to --out.",
     )
     parser.add_argument("scenario", nargs="?", default="corridor", metavar="SCENARIO",
                         help="a scenario TOML file or a built-in name")  # fmt: skip

@@ -2,8 +2,8 @@
 
 A scenario is data (a TOML file, see `sims/`), validated eagerly in Python: an unknown
 key or a bad value raises `jaxwbc.ConfigError` naming the key. The built-in scenarios
-(`corridor`, `obstacle`, `outreach`, `straight`) are TOML files shipped in
-`jaxwbc/assets/` (the files in `sims/` are copies for users to edit).
+(`corridor`, `obstacle`, `outreach`, `straight`, `shuttle`, `impulse`, `stress`) are TOML
+files shipped in `jaxwbc/assets/` (the files in `sims/` are copies for users to edit).
 
 File format (every key optional unless marked; units SI):
 
@@ -270,5 +270,5 @@ def builtin_text(name: str) -> str:
 
 
 def builtin(name: str, dtype=None) -> Scenario:
-    """A built-in scenario: `corridor`, `obstacle`, `outreach` or `straight`."""
+    """A built-in scenario, one of `BUILTIN`."""
     return loads(builtin_text(name), dtype)

@@ -1,4 +1,4 @@
-"""`jaxwbc sweep` and `jaxwbc tune` (jax is imported when they run)."""
+"""`jaxwbc sweep` and `jaxwbc tune`: their options, and the handlers that run them."""
 
 from __future__ import annotations
 
@@ -9,8 +9,8 @@ def add_parser(add_command) -> None:
     parser = add_command(
         "sweep",
         help="run thousands of Params settings over a scenario, in vmapped chunks",
-        description="Run a sweep spec (TOML; default: the corridor over alpha_a, alpha_d, "
-        "beta, eta, 1024 settings) in chunks of vmapped rollouts; write results.csv (one "
+        description="Run a sweep spec (TOML; default: the shuttle over alpha_a, alpha_d, "
+        "beta, eta, 512 settings) in chunks of vmapped rollouts; write results.csv (one "
         "row per setting), summary.json (best per metric, Pareto front of effort vs "
         "safety margin) and plots/ to --out. --resume finishes an interrupted sweep.",
     )
@@ -33,12 +33,14 @@ def add_parser(add_command) -> None:
 def add_tune_parser(add_command) -> None:
     parser = add_command(
         "tune",
-        help="tune the controller by gradient through the closed loop (optax)",
-        description="Minimise operator effort + tracking error (with smooth penalties for "
-        "tank depletion, CBF violations and QP faults) over a batch of operator "
-        "randomisations, by gradient through the whole closed loop; checkpoints every "
-        "step (--resume continues); writes tuned_params.json, report.json (held-out "
-        "comparison) and loss.png to --out. See jaxwbc/sweep/tune.py for the spec.",
+        help="tune the controller's gains over operator draws (CMA-ES, or gradient)",
+        description="Minimise a robust loss (the mean over operator draws plus the mean "
+        "of the worst draws; effort, tracking, the oscillation index, penalties for tank "
+        "depletion, CBF violations and QP faults) by the spec's method: CMA-ES (default) "
+        "or a Halton sweep or random search over the spec's box, or a population "
+        "descended by gradient through the whole closed loop (checkpointed every step, "
+        "--resume continues). Writes tuned_params.json and report.json (held-out "
+        "comparison) to --out. See jaxwbc/sweep/tune.py for the spec.",
     )
     parser.add_argument("spec", nargs="?", default=None, metavar="SPEC.toml",
                         help="tuning spec (none: the built-in default tuning)")  # fmt: skip

@@ -94,8 +94,8 @@ def require_cmaes() -> None:
     try:
         import cmaes  # noqa: F401
     except ImportError:
-        raise ConfigError("--baselines", True, "needs the cmaes package: "
-                          "pip install 'jaxwbc[tune]'") from None  # fmt: skip
+        raise ConfigError("method", "cmaes", "needs the cmaes package (a dependency of "
+                          "jaxwbc: pip install cmaes)") from None  # fmt: skip
 
 
 def _halton(spec, losses_of, settings, dimensions):

@@ -45,8 +45,9 @@ Spec (TOML), every key optional but `tune`:
     randomisations = 4         # operator draws per step (new draws every step)
     population = 1             # starts descended at once (Halton over [start.NAME])
     selection_draws = 8        # draws on which the final starts are compared
-    method = "gradient"        # what writes tuned_params.json: "gradient", or a baseline
-                               # of jaxwbc.sweep.search ("halton", "random", "cmaes")
+    method = "cmaes"           # what writes tuned_params.json: "gradient", or a baseline
+                               # of jaxwbc.sweep.search ("halton", "random", "cmaes");
+                               # CMA-ES by default: it won at equal compute (README)
     budget = 1e5               # simulated s of a baseline run alone (default: the
                                # population's compute at GRADIENT_COST)
     held_out = 8               # draws never used in training, for the final report
@@ -99,10 +100,10 @@ _KEYS = {"scenario", "plant", "duration", "tune", "steps", "learning_rate", "opt
          "evaluation_draws", "clip_norm", "schedule", "divergence", "restarts",
          "selection_draws", "method", "budget"}  # fmt: skip
 METHODS = ("gradient", "halton", "random", "cmaes")
-GRADIENT_COST = 5.0
+GRADIENT_COST = 8.6
 """A gradient rollout's cost in forward rollouts, for a search run alone without a
-`budget` (measured 4.6-5.3 by `benchmarks/tune_population.py` and in tunings, 2 cores,
-2026-12-17); a run with `--baselines` measures its own."""
+`budget`: measured by `sweeps/tune_robust.toml`'s run (16 starts x 6 draws of 10 s, two
+cores, 2026-12-17; 5.3 on 0.6 s rollouts); a run with `--baselines` measures its own."""
 _WEIGHTS = {"effort": 1.0, "tracking": 10.0, "tank": 10.0, "violation": 1e3, "faults": 1.0,
             "tank_margin": 0.5, "oscillation": 10.0, "cvar": 1.0,
             "cvar_share": 0.1}  # fmt: skip
@@ -178,7 +179,7 @@ class TuneSpec:
     divergence: float = 10.0  # a start above this many times its first loss diverged
     restarts: int = 2  # restarts from its best point before a diverging start is dropped
     selection_draws: int = 8  # draws on which the final starts are compared
-    method: str = "gradient"  # what writes tuned_params.json: "gradient" or a baseline
+    method: str = "cmaes"  # what writes tuned_params.json: "gradient" or a baseline
     budget: float | None = None  # simulated s of a baseline run alone (None: the
     #   population's steps x starts x draws x duration x GRADIENT_COST)
 
