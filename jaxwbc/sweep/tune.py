@@ -542,7 +542,7 @@ class _Guard:
 
     @classmethod
     def from_saved(cls, saved) -> _Guard:
-        data = json.loads(str(saved["guard"]))
+        data = files.parse_json(str(saved["guard"]), "checkpoint.npz guard")
         return cls(np.asarray(saved["best_z"]), np.asarray(data["best_loss"], np.float64),
                    np.asarray(data["first_loss"], np.float64),
                    np.asarray(data["restarts"], np.int64), np.asarray(data["dropped"], bool),
