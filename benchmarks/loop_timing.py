@@ -8,8 +8,8 @@ reading, answered at once: the loop and the controller alone). For each rate (50
 period jitter (the wake-up's lateness after each cycle's due time: median, p99, max),
 the step + I/O time of a cycle (read, watchdog, controller, speed guard, send: median,
 p99), and the deadline misses per 10,000 periods (a cycle whose step + I/O ended past
-its period, plus whole periods skipped). The log is written as in `jaxwbc run` (encoded
-in the loop's thread, after the send). The
+its period, plus whole periods skipped). The log is written as in `jaxwbc run` (by its
+writer process, `LogProcess`). The
 watchdogs run with thresholds too wide to trip, so that the controller runs in every
 cycle (a trip would latch it and make the later cycles cheaper).
 
@@ -36,8 +36,8 @@ jax.config.update("jax_cpu_enable_async_dispatch", False)
 
 import jaxwbc  # noqa: E402
 from jaxwbc import export  # noqa: E402
-from jaxwbc.deploy import mcap_log  # noqa: E402
 from jaxwbc.deploy.backend import ArtifactBackend  # noqa: E402
+from jaxwbc.deploy.log_process import LogProcess  # noqa: E402
 from jaxwbc.deploy.loop import RealTimeLoop  # noqa: E402
 from jaxwbc.deploy.sim_process import SimRobotProcess  # noqa: E402
 from jaxwbc.deploy.watchdog import WatchdogConfig  # noqa: E402
@@ -83,7 +83,7 @@ def measure(artifact: Path, rate: float, steps: int, pin: int | None, folder: Pa
         wrench_max_age=10.0, joints_max_age=10.0, base_max_age=10.0, command_ack_max_age=10.0,
         comm_timeout=10.0, deadline_misses=10**9, controller_faults=10**9,
     )  # fmt: skip
-    log = mcap_log.McapLog(folder / f"loop_{robot_kind}_{rate:g}.mcap", {"benchmark": True})
+    log = LogProcess(folder / f"loop_{robot_kind}_{rate:g}.mcap", {"benchmark": True})
     loop = RealTimeLoop(robot, ArtifactBackend(artifact), rate=rate, watchdog=config, log=log,
                         pin=pin)  # fmt: skip
     summary = loop.run(steps / rate)
@@ -92,7 +92,8 @@ def measure(artifact: Path, rate: float, steps: int, pin: int | None, folder: Pa
     return {
         "rate": rate, "cycles": summary.steps,
         "jitter_us": (np.median(lateness), np.percentile(lateness, 99), lateness.max()),
-        "work_us": (np.median(work), np.percentile(work, 99)),
+        "work_us": (np.median(work), np.percentile(work, 99), np.percentile(work, 99.9),
+                    work.max()),
         "misses_per_10k": 1e4 * summary.missed / max(1, summary.steps + summary.skipped),
         "trips": sorted({rule for _, rule, _ in summary.trips}),
         "controller_steps": summary.controller_steps,
@@ -110,14 +111,15 @@ def main() -> None:
         artifact = export.export_to_file(folder / "c.jaxwbc", jaxwbc.Params.default())
         print(f"loop timing, {args.steps} cycles per rate, artifact + simulated robot"
               f"{'' if args.pin is None else f', loop pinned to core {args.pin}'}")  # fmt: skip
-        print("| robot | rate | jitter median / p99 / max (us) | step + I/O median / p99 (us) "
-              "| misses per 10k | controller steps |")  # fmt: skip
+        print("| robot | rate | jitter median / p99 / max (us) | step + I/O p50 / p99 / p99.9 "
+              "/ max (us) | misses per 10k | controller steps |")  # fmt: skip
         print("|---|---:|---:|---:|---:|---:|")
         for robot_kind, rate in ((kind, rate) for kind in ("sim", "still") for rate in args.rates):
             r = measure(artifact, rate, args.steps, args.pin, folder, robot_kind)
             j, w = r["jitter_us"], r["work_us"]
             print(f"| {robot_kind} | {rate:g} Hz | {j[0]:.0f} / {j[1]:.0f} / {j[2]:.0f} | "
-                  f"{w[0]:.0f} / {w[1]:.0f} | {r['misses_per_10k']:.1f} | "
+                  f"{w[0]:.0f} / {w[1]:.0f} / {w[2]:.0f} / {w[3]:.0f} | "
+                  f"{r['misses_per_10k']:.1f} | "
                   f"{r['controller_steps']} of {r['cycles']} |",
                   flush=True)  # fmt: skip
             time.sleep(0.5)

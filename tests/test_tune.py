@@ -4,6 +4,7 @@ settings by construction, and resuming an interrupted tuning to the same result.
 from __future__ import annotations
 
 import csv
+import dataclasses
 import functools
 import math
 
@@ -122,6 +123,63 @@ def test_the_robust_loss_is_the_mean_plus_the_cvar_of_the_worst_share():
         np.testing.assert_allclose(gradient, expected_gradient, rtol=1e-12)
 
 
+def test_a_loss_over_two_plants_is_the_robust_loss_of_both_plants_runs(monkeypatch):
+    """Every draw runs on each plant: the two-plant loss's runs are the single-plant
+    losses' runs, plant after plant, and its value the robust loss of all of them (so
+    a setting that rings on one plant only is caught). The second plant stands in for
+    MJX (compiling MJX here would cost minutes): the kinematic plant with a sensor that
+    reads 1.5 times the force."""
+    from jaxwbc import Params
+    from jaxwbc.sim import plant as plant_lib
+
+    @jax.tree_util.register_pytree_node_class
+    class StrongSensor:
+        def __init__(self, inner):
+            self.inner, self.robot = inner, inner.robot
+
+        def tree_flatten(self):
+            return (self.inner,), None
+
+        @classmethod
+        def tree_unflatten(cls, _, children):
+            return cls(*children)
+
+        def __getattr__(self, name):  # init, observe, step: the kinematic plant's
+            return getattr(self.inner, name)
+
+        def wrench(self, state, sense, hand_force):
+            return 1.5 * self.inner.wrench(state, sense, hand_force)
+
+    make_plant = plant_lib.make_plant
+    monkeypatch.setattr(
+        plant_lib,
+        "make_plant",
+        lambda name: (
+            make_plant(name) if name == "kinematic" else StrongSensor(make_plant("kinematic"))
+        ),
+    )
+    both = tune_lib.from_dict(
+        {
+            "scenario": "straight",
+            "duration": SPEC.duration,
+            "randomisations": 2,
+            "plant": ["kinematic", "mjx"],
+        }
+    )
+    keys = tune_lib._keys(both, tune_lib.TRAIN, 0, both.randomisations)
+    params = Params.default().replace(alpha_a=7.0)
+    value, (losses, metrics) = tune_lib.make_loss(both)[1](params, keys)
+    alone = [tune_lib.make_loss(dataclasses.replace(both, plants=(name,)))[1](params, keys)
+             for name in both.plants]  # fmt: skip
+    expected = np.concatenate([np.asarray(one[1][0]) for one in alone])
+    np.testing.assert_allclose(np.asarray(losses), expected, rtol=1e-9)
+    assert not np.allclose(expected[:2], expected[2:])  # the plants do differ
+    np.testing.assert_allclose(float(value), float(tune_lib.robust_loss(both, expected)),
+                               rtol=1e-12)  # fmt: skip
+    assert np.asarray(metrics.effort_mean).shape == (4,)
+    assert tune_lib._runs_on(both.plants) == "kinematic and mjx plants"
+
+
 def test_full_space_gradient_matches_central_differences():
     """The clamps, W blocks and the lag through `from_unconstrained`: d loss / d z against
     central differences on the short carry."""
@@ -162,7 +220,9 @@ def test_full_space_gradient_matches_central_differences():
      ({"method": "lbfgs"}, "method"), ({"budget": -1.0}, "budget"),
      ({"tune": ["beta"], "start": {"beta": {"low": 0.5, "high": 1.5}}}, "start.beta"),
      ({"weights": {"comfort": 1.0}}, "weights.comfort"), ({"optimizer": "lbfgs"}, "optimizer"),
-     ({"learning_rate": -1.0}, "learning_rate"), ({"colour": 1}, "colour")],
+     ({"learning_rate": -1.0}, "learning_rate"), ({"colour": 1}, "colour"),
+     ({"plant": "pybullet"}, "plant"), ({"plant": []}, "plant"),
+     ({"plant": ["mjx", "mjx"]}, "plant")],
 )  # fmt: skip
 def test_bad_tuning_specs_name_the_key(data, key):
     with pytest.raises(ConfigError, match=key):
@@ -204,7 +264,7 @@ def test_the_shipped_tuning_specs_load_and_the_example_sweep_matches_its_runs():
     assert spec.tune == GAINS and spec.steps == 30 and dict(spec.weights)["tracking"] == 10.0
     shuttle = tune_lib.load(sweeps / "tune_shuttle.toml")
     sweep = spec_lib.load(sweeps / "tune_shuttle_sweep.toml")
-    ours = tune_lib._runs(shuttle.scenario, shuttle.duration, shuttle.plant)
+    ours = tune_lib._runs(shuttle.scenario, shuttle.duration, shuttle.plants)
     assert tune_lib._runs(sweep.scenario, sweep.duration, sweep.plant) == ours
     assert tuple(axis.field for axis in sweep.axes) == shuttle.tune and not sweep.fixed
 
@@ -403,10 +463,13 @@ def test_a_tuning_with_baselines_spends_equal_compute_and_reports_restarts(tmp_p
     compute = report["compute"]
     assert compute["gradient_cost"] > 1  # a gradient rollout costs more than a forward one
     duration = spec.duration
-    batch = spec.population * spec.randomisations * duration
+    # within one setting's draws; CMA-ES spends whole generations (Hansen's size for 4
+    # coordinates, 8), to within half of one
+    setting = spec.randomisations * duration
     table = report["comparison"]["methods"]
-    for name in ("halton", "random", "cmaes"):
-        assert abs(table[name]["simulated_seconds"] - compute["simulated_seconds"]) <= batch
+    for name, slack in (("halton", 1), ("random", 1), ("cmaes", 1 + 8 / 2)):
+        difference = abs(table[name]["simulated_seconds"] - compute["simulated_seconds"])
+        assert difference <= slack * setting + 1e-9, name
     rows = [line for line in (tmp_path / "comparison.md").read_text().splitlines()
             if line.startswith("| ") and not line.startswith("| method")]  # fmt: skip
     assert [row.split(" | ")[0][2:] for row in rows] == list(table)

@@ -215,6 +215,22 @@ def offset_point_jacobian(J: jax.Array, offset_world: jax.Array) -> jax.Array:
     return J[:3] - mm(skew(offset_world), J[3:])
 
 
+def far_end(robot: Robot, base_pose: jax.Array, q_arm: jax.Array) -> tuple[WholeBody, jax.Array]:
+    """(whole-body kinematics, the plank's far end's offset from the tool, world frame)."""
+    kin = whole_body(robot, base_pose, q_arm)
+    offset = kin.R_world_tool @ (robot.plank_length * robot.plank_axis_tool)
+    return kin, offset
+
+
+def point_speeds(robot: Robot, base_pose: jax.Array, q_arm: jax.Array, qdot: jax.Array):
+    """(2,) m/s: the tool point's and the plank's far end's speeds under `qdot` (N_QDOT,),
+    what a speed guard bounds beside the drives' own limits."""
+    kin, offset = far_end(robot, base_pose, q_arm)
+    v_tool = kin.jacobian[:3] @ qdot
+    v_end = offset_point_jacobian(kin.jacobian, offset) @ qdot
+    return jnp.stack([jnp.linalg.norm(v_tool), jnp.linalg.norm(v_end)])
+
+
 def point_jacobian(
     robot: Robot, base_pose: jax.Array, q_arm: jax.Array, p_tool_point: jax.Array
 ) -> jax.Array:

@@ -18,6 +18,7 @@ import numpy as np
 from jax import lax
 
 from jaxwbc.control.controller import Command, Info, Observation, Params, State, init, step
+from jaxwbc.control.kinematics import point_speeds
 from jaxwbc.control.robot import Robot
 
 _INIT = jax.jit(init)
@@ -121,6 +122,15 @@ class Controller:
             return None
         return self._compiled[2].unpack(self._output)[1]
 
+    @property
+    def point_speeds(self) -> np.ndarray | None:
+        """(2,) m/s: the last command's tool-point and far-end speeds at its observation's
+        pose (`kinematics.point_speeds`, computed in the step's own call): what a speed
+        guard bounds."""
+        if self._output is None:
+            return None
+        return self._compiled[2].unpack(self._output)[2]
+
     def init(self, obs: Observation) -> None:
         """Reset the state (admittance at rest, default M and D, initial tank energy)."""
         state = _INIT(self.params, self.robot, obs)
@@ -145,14 +155,15 @@ class Controller:
         observations, states = _Packing(obs, dtype), _Packing(state, dtype)
         command, _, info = jax.eval_shape(lambda: step(params, robot, state, obs, dt))
         outputs = _Packing((Command(*(np.zeros(c.shape, c.dtype) for c in command)),
-                            Info(*(np.zeros(i.shape, i.dtype) for i in info))), dtype)  # fmt: skip
+                            Info(*(np.zeros(i.shape, i.dtype) for i in info)),
+                            np.zeros(2, dtype)), dtype)  # fmt: skip
 
         def packed(obs_vector, state_vector):
-            command, new_state, info = step(
-                params, robot, states.unpack(state_vector),
-                observations.unpack(obs_vector), dt,
-            )  # fmt: skip
-            return states.pack_traced(new_state), outputs.pack_traced((command, info))
+            now = observations.unpack(obs_vector)
+            command, new_state, info = step(params, robot, states.unpack(state_vector), now, dt)
+            qdot = jnp.concatenate([command.wheel_speeds, command.joint_speeds])
+            speeds = point_speeds(robot, now.base_pose, now.q_arm, qdot)
+            return states.pack_traced(new_state), outputs.pack_traced((command, info, speeds))
 
         compiled = jax.jit(in_line(packed, (states.size, outputs.size), dtype))
         return observations, states, outputs, compiled

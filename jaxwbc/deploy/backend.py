@@ -66,7 +66,9 @@ class ArtifactBackend:
             np.asarray(named.pop("command.wheel_speeds"), np.float64),
             np.asarray(named.pop("command.joint_speeds"), np.float64),
         )
-        return command, {k.removeprefix("info."): v for k, v in named.items()}
+        # an artifact exported before the guard's speeds were in the call has none
+        return command, {k.removeprefix("info.").removeprefix("guard."): v
+                         for k, v in named.items()}  # fmt: skip
 
 
 class LiveBackend:
@@ -88,8 +90,10 @@ class LiveBackend:
         if reset:
             self._controller.init(obs)
         command = self._controller.step(obs)
+        info = dict(self._controller.info._asdict())
+        info["point_speeds"] = self._controller.point_speeds
         return (
             Command(np.asarray(command.wheel_speeds, np.float64),
                     np.asarray(command.joint_speeds, np.float64)),
-            dict(self._controller.info._asdict()),
+            info,
         )  # fmt: skip

@@ -38,6 +38,9 @@ def add_parsers(add_command) -> None:
                      help="TOML with a [watchdog] table of thresholds")  # fmt: skip
     run.add_argument("--pin", type=int, default=None, metavar="CORE",
                      help="pin the loop's thread to this core")  # fmt: skip
+    run.add_argument("--realtime", action="store_true",
+                     help="SCHED_FIFO priority and locked memory for the loop, where this "
+                     "user may (else a one-line warning and the normal mode)")  # fmt: skip
     sim = run.add_argument_group("simulated robot (--robot sim)")
     sim.add_argument("--scenario", default="shuttle", help="start pose, operator, obstacles")
     sim.add_argument("--seed", type=int, default=None,
@@ -119,8 +122,8 @@ def run_command(args: argparse.Namespace) -> int:
     from jaxwbc.control.robot import Robot
     from jaxwbc.deploy import backend as backend_lib
     from jaxwbc.deploy import speed_profile
+    from jaxwbc.deploy.log_process import LogProcess
     from jaxwbc.deploy.loop import RealTimeLoop
-    from jaxwbc.deploy.mcap_log import McapLog
     from jaxwbc.deploy.watchdog import WatchdogConfig
     from jaxwbc.errors import ConfigError, FileError
 
@@ -148,14 +151,14 @@ def run_command(args: argparse.Namespace) -> int:
         backend = backend_lib.LiveBackend(profile.params(params, robot_geometry), robot_geometry)
     robot = _robot(args, injected)
     loop = RealTimeLoop(robot, backend, rate=args.rate, watchdog=watchdog, profile=profile,
-                        pin=args.pin)  # fmt: skip
+                        pin=args.pin, realtime=args.realtime)  # fmt: skip
     metadata = {
         "controller": backend.describe(), "rate": args.rate, "profile": args.profile,
         "watchdog": loop.watchdog.config.__dict__, "robot": args.robot,
         "scenario": args.scenario if args.robot == "sim" else None, "inject": args.inject,
         "versions": {"jaxwbc": __version__, "jax": jax.__version__},
     }  # fmt: skip
-    loop.log = McapLog(args.log, metadata)
+    loop.log = LogProcess(args.log, metadata)  # encoded and written off the loop's core
 
     def stop(signum, _frame):  # a first Ctrl-C ramps to zero; a second one interrupts
         loop.request_stop()

@@ -4,7 +4,12 @@ Scheduling is by `time.perf_counter()`: cycle k is due at t0 + k / rate; the loo
 sleeps until `SPIN` before it, then spins to it, as ur_rtde's `waitPeriod` does. A
 cycle that starts more than a whole period late skips to the next due time (each
 skipped period counts as a miss). With `pin` the loop's thread is pinned to that core
-(`os.sched_setaffinity` on its thread id).
+(`os.sched_setaffinity` on its thread id). With `realtime`, after the compile, the loop's
+thread takes SCHED_FIFO priority `REALTIME_PRIORITY` and the process's memory is locked
+as it is touched (`mlockall(MCL_CURRENT | MCL_FUTURE | MCL_ONFAULT)`: no page fault
+waits for the disk, and memory reserved but never used is not locked); where the user
+may not (no CAP_SYS_NICE or rtprio limit, a memlock limit), a one-line `warning` event
+says which and the loop runs in the normal mode. Both are undone when the run ends.
 
 One cycle:
 
@@ -25,6 +30,8 @@ ramp starts from the last command that was sent.
 from __future__ import annotations
 
 import collections
+import ctypes
+import ctypes.util
 import dataclasses
 import gc
 import math
@@ -59,6 +66,8 @@ WARM_UP_STEPS = 50  # controller calls before the clock starts
 AGE_SAMPLING = 0.5  # s: how long the warm-up watches the sensors' ages
 AGE_MARGIN = 3.0  # default sensor-age bound / the oldest sample of the warm-up
 STEP_SHARE = 0.8  # of the period: a step slower than this (median) cannot hold the rate
+REALTIME_PRIORITY = 80  # SCHED_FIFO, as ros2_control's controller manager (below the
+#   kernel's interrupt threads at 50-99 only in name: a PREEMPT_RT kernel's are at 50)
 SPIN = 3e-4  # s: the loop sleeps until this long before a cycle is due, then spins: a
 #   sleep here overshoots by 0.1-1.8 ms (measured, p50-p99); the simulated robot runs in
 #   its own process, so the spin takes nothing from it
@@ -100,6 +109,7 @@ class RealTimeLoop:
         profile: profile_lib.SpeedProfile | None = None,
         log=None,
         pin: int | None = None,
+        realtime: bool = False,
     ):
         check_timing(rate=rate, pin=pin)
         self.robot, self.backend, self.log = robot, backend, log
@@ -117,6 +127,8 @@ class RealTimeLoop:
         self.guard = profile_lib.Guard(self.profile, backend.params, robot_geometry)
         self._last_reading = None
         self.pin = pin
+        self.realtime = realtime
+        self.realtime_state: dict = {}  # what --realtime obtained ("scheduler", "memory")
         self._reset_requested = threading.Event()
         self._stop_requested = threading.Event()
         self.summary = RunSummary()
@@ -145,16 +157,20 @@ class RealTimeLoop:
         robot is stopped and closed and the log finished."""
         check_timing(duration=duration)
         switch = sys.getswitchinterval()
+        undo = lambda: None  # noqa: E731 (the real-time mode's undo, once entered)
         try:
             if self.pin is not None:
                 os.sched_setaffinity(threading.get_native_id(), {self.pin})
             sys.setswitchinterval(1e-4)  # a background thread hands the GIL back within 0.1 ms
             self.robot.start()
             compiled = self._warm_up()  # s, reported in the start event
+            if self.realtime:
+                undo = _enter_realtime(self.realtime_state)
             self.on_start()
             self._loop(duration, compiled)
         finally:
             self._shutdown()
+            undo()
             sys.setswitchinterval(switch)
             gc.unfreeze()
         return self.summary
@@ -174,6 +190,14 @@ class RealTimeLoop:
             detail += ", sensors still stale after 2 s"
         if self.startup_warning:
             self._event(self._t0, "warning", "", self.startup_warning)
+        for what, obtained in self.realtime_state.items():
+            if obtained != "on":
+                self._event(self._t0, "warning", "", f"--realtime: {what}: {obtained}")
+        if self.realtime:
+            detail += ", real-time mode: " + ", ".join(
+                f"{what} {'on' if obtained == 'on' else 'off'}"
+                for what, obtained in self.realtime_state.items()
+            )
         self._event(self._t0, "start", "", detail)
         k = 0
         while True:
@@ -317,7 +341,10 @@ class RealTimeLoop:
         if trips:
             self._trip(t_control, trips)
         if self.safe_stop.mode == watchdog_lib.RUNNING:
-            command, limited = self.guard(controller_command, reading or self._last_reading)
+            # the step's own speeds where it ran (one call a cycle); a held command's anew
+            speeds = info.get("point_speeds") if ran else None
+            command, limited = self.guard(controller_command, reading or self._last_reading,
+                                          speeds)  # fmt: skip
             self.summary.speed_limited += limited
         else:
             command = self.safe_stop.command(t_control)
@@ -439,3 +466,37 @@ class RealTimeLoop:
             "step": k, "lateness": wake - due, "read": t_read - wake, "control": t_control - t_read,
             "send": t_sent - t_control, "work": t_sent - wake, "missed": missed,
         })  # fmt: skip
+
+
+_MCL_CURRENT, _MCL_FUTURE, _MCL_ONFAULT = 1, 2, 4  # <sys/mman.h>
+
+
+def _enter_realtime(state: dict):
+    """SCHED_FIFO for the calling thread and locked memory, each where permitted; `state`
+    gets {"scheduler": "on" | why not, "memory": "on" | why not}. Returns the undo."""
+    undo = []
+    thread = threading.get_native_id()
+    try:
+        before = os.sched_getscheduler(thread), os.sched_getparam(thread)
+        os.sched_setscheduler(thread, os.SCHED_FIFO, os.sched_param(REALTIME_PRIORITY))
+        state["scheduler"] = "on"
+        undo.append(lambda: os.sched_setscheduler(thread, before[0], before[1]))
+    except OSError as error:
+        state["scheduler"] = (f"SCHED_FIFO {REALTIME_PRIORITY} refused ({error.strerror}): "
+                              "needs CAP_SYS_NICE or an rtprio limit (ulimit -r)")  # fmt: skip
+    libc = ctypes.CDLL(ctypes.util.find_library("c"), use_errno=True)
+    if libc.mlockall(_MCL_CURRENT | _MCL_FUTURE | _MCL_ONFAULT) == 0:
+        state["memory"] = "on"
+        undo.append(libc.munlockall)
+    else:
+        state["memory"] = (f"mlockall refused ({os.strerror(ctypes.get_errno())}): needs "
+                           "CAP_IPC_LOCK or a memlock limit (ulimit -l)")  # fmt: skip
+
+    def leave():
+        for action in reversed(undo):
+            try:
+                action()
+            except OSError:
+                pass
+
+    return leave

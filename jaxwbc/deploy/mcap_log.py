@@ -93,12 +93,12 @@ def encode(message: dict) -> bytes:
 class McapLog:
     """An MCAP writer for one run (see the module docstring). Use as a context manager.
 
-    Messages are encoded and written in the caller's thread (the loop writes them after
-    its send, outside step + I/O: measured 0.66 ms a cycle through `_json_ready` with
-    today's `Info`, see `encode`; a chunk's close ~1 ms every 0.5 s);
-    only the fsync, which may take far longer on a busy disk and releases the GIL, runs
-    in a thread of its own. (Encoding in a writer thread was measured to cost the loop
-    ten times more: every GIL hand-back of the loop's XLA calls waited for it.) With
+    Messages are encoded and written in the caller's thread (a chunk's close ~1 ms every
+    0.5 s); only the fsync, which may take far longer on a busy disk and releases the
+    GIL, runs in a thread of its own. `jaxwbc run` writes through
+    `jaxwbc.deploy.log_process.LogProcess`, which runs this writer in a process of its
+    own (encoding in a thread of the loop's process was measured to cost the loop ten
+    times more: every GIL hand-back of the loop's XLA calls waited for it). With
     `exclusive` (the default) the path must not exist: a run's log is never overwritten.
     """
 

@@ -27,9 +27,9 @@ import dataclasses
 import functools
 
 import jax
-import jax.numpy as jnp
 import numpy as np
 
+from jaxwbc.control.kinematics import point_speeds
 from jaxwbc.control.robot import N_JOINTS, N_WHEELS
 from jaxwbc.deploy.interface import Command
 from jaxwbc.errors import ConfigError
@@ -88,17 +88,6 @@ def get(name: str) -> SpeedProfile:
     return PROFILES[name]
 
 
-def point_speeds(robot, base_pose, q_arm, qdot) -> jax.Array:
-    """(2,) m/s: the tool point's and the plank's far end's speeds under `qdot`."""
-    from jaxwbc.control import kinematics
-    from jaxwbc.sim.kinematic_plant import far_end
-
-    kin, offset = far_end(robot, base_pose, q_arm)
-    v_tool = kin.jacobian[:3] @ qdot
-    v_end = kinematics.offset_point_jacobian(kin.jacobian, offset) @ qdot
-    return jnp.stack([jnp.linalg.norm(v_tool), jnp.linalg.norm(v_end)])
-
-
 class Guard:
     """The last line before the drives (see the module docstring)."""
 
@@ -109,24 +98,28 @@ class Guard:
         # the geometry compiled in: a call passes three small arrays, not the Robot pytree
         self._point_speeds = jax.jit(functools.partial(point_speeds, robot))
 
-    def ratio(self, command: Command, reading) -> float:
-        """How far over its limits the command is (<= 1: within them)."""
+    def ratio(self, command: Command, reading, speeds=None) -> float:
+        """How far over its limits the command is (<= 1: within them). `speeds`: the
+        command's (tool, far end) speeds at the reading's pose, where the controller's
+        compiled step computed them with the command; else computed here."""
         u = command.vector()
         ratio = float(np.max(np.abs(u) / self.drive_limits))
         r, L = float(self.robot.wheel_radius), float(self.robot.wheel_separation)
         if self.profile.yaw_rate is not None:
             yaw = r * (u[1] - u[0]) / L
             ratio = max(ratio, abs(yaw) / self.profile.yaw_rate)
-        if self._cartesian and reading is not None:
-            tool, end = np.asarray(self._point_speeds(reading.base_pose, reading.q_arm, u))
+        if self._cartesian and (reading is not None or speeds is not None):
+            if speeds is None:
+                speeds = self._point_speeds(reading.base_pose, reading.q_arm, u)
+            tool, end = np.asarray(speeds)
             for speed, limit in ((tool, self.profile.tool_speed), (end, self.profile.end_speed)):
                 if limit is not None:
                     ratio = max(ratio, float(speed) / limit)
         return ratio
 
-    def __call__(self, command: Command, reading) -> tuple[Command, bool]:
+    def __call__(self, command: Command, reading, speeds=None) -> tuple[Command, bool]:
         """The command scaled as a whole to meet every limit; True if it was scaled."""
-        ratio = self.ratio(command, reading)
+        ratio = self.ratio(command, reading, speeds)
         if ratio <= 1.0 + 1e-9:
             return command, False
         return Command.from_vector(command.vector() / ratio), True

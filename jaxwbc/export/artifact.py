@@ -28,7 +28,9 @@ that a 500 Hz loop moves three arrays per step, not dozens.
 - `params` (tunable variant only): every `Params` leaf, raveled ("params.admittance.alpha_a",
   ...; the header's "params" holds their values as a parameter file does, a table per
   group: see `jaxwbc.params_file`);
-- `output`: the command (wheel speeds, joint speeds) and every `Info` field.
+- `output`: the command (wheel speeds, joint speeds), every `Info` field, and
+  `guard.point_speeds`, the command's tool-point and far-end speeds (m/s) at the
+  observation's pose, which `jaxwbc run`'s speed guard bounds.
 
 Every vector has the artifact's dtype; the header's entries (name, offset, shape,
 kind, unit, frame) say where each named array lies. With reset = 1 the function ignores
@@ -56,6 +58,7 @@ import numpy as np
 
 from jaxwbc import __version__, files, params_file
 from jaxwbc.control import controller as ctl
+from jaxwbc.control import kinematics
 from jaxwbc.control.live import in_line
 from jaxwbc.control.robot import N_JOINTS, N_WHEELS, Robot
 from jaxwbc.errors import ArtifactError, ConfigError
@@ -78,6 +81,7 @@ _OBSERVATION_DOC = {
 _COMMAND_DOC = {
     "wheel_speeds": ("rad/s", "left, right drive wheel"),
     "joint_speeds": ("rad/s", "UR10e joint space"),
+    "point_speeds": ("m/s", "tool point, plank far end: the command at the observation's pose"),
 }
 _INFO_DOC = {
     "h_safety": ("m^2", "plank-obstacle barrier per obstacle slot"),
@@ -130,6 +134,14 @@ def _templates(params, robot, max_obstacles, dtype):
     return head | flatten("obs", obs), obs, ctl.init(params, robot, obs)
 
 
+def _point_speeds(robot: Robot, obs: ctl.Observation, command: ctl.Command):
+    """The command's tool and far-end speeds at the observation's pose: the runtime's
+    speed guard bounds them, and computed here they share the step's kinematics and
+    its call (one compiled call a cycle)."""
+    qdot = jnp.concatenate([command.wheel_speeds, command.joint_speeds])
+    return kinematics.point_speeds(robot, obs.base_pose, obs.q_arm, qdot)
+
+
 def build_function(params: ctl.Params, robot: Robot, variant: str, max_obstacles: int, dtype):
     """The packed step that gets exported, and the layouts of its four vectors."""
     input_named, obs_template, state_template = _templates(params, robot, max_obstacles, dtype)
@@ -150,12 +162,15 @@ def build_function(params: ctl.Params, robot: Robot, variant: str, max_obstacles
         state = jax.tree.map(lambda a, b: jnp.where(named["reset"], a, b), fresh, given)
         command, new_state, info = ctl.step(p, robot, state, obs, named["dt"])
         output = flatten("command", command) | flatten("info", info)
+        output["guard.point_speeds"] = _point_speeds(robot, obs, command)
         return pack(flatten("state", new_state), dtype), pack(output, dtype)
 
+    zero = ctl.Command(jnp.zeros(N_WHEELS, dtype), jnp.zeros(N_JOINTS, dtype))
     output_named = jax.eval_shape(
         lambda: (
-            flatten("command", ctl.Command(jnp.zeros(N_WHEELS, dtype), jnp.zeros(N_JOINTS, dtype)))
+            flatten("command", zero)
             | flatten("info", ctl.step(params, robot, state_template, obs_template, 0.002)[2])
+            | {"guard.point_speeds": _point_speeds(robot, obs_template, zero)}
         )
     )
     layouts["output"] = layout(output_named, {**_COMMAND_DOC, **_INFO_DOC})

@@ -21,13 +21,6 @@ from jaxwbc.control.robot import N_QDOT, Robot
 from jaxwbc.sim.plant import Sense, transported_wrench
 
 
-def far_end(robot: Robot, base_pose, q_arm):
-    """(whole-body kinematics, the far end's offset from the tool in the world frame)."""
-    kin = kinematics.whole_body(robot, base_pose, q_arm)
-    offset = kin.R_world_tool @ (robot.plank_length * robot.plank_axis_tool)
-    return kin, offset
-
-
 class KinematicState(NamedTuple):
     base_pose: jax.Array  # (3,)
     q_arm: jax.Array  # (N_JOINTS,)
@@ -45,7 +38,7 @@ class KinematicPlant:
         return KinematicState(base_pose, q_arm, jnp.zeros((N_QDOT,), base_pose.dtype))
 
     def observe(self, state: KinematicState) -> Sense:
-        kin, offset = far_end(self.robot, state.base_pose, state.q_arm)
+        kin, offset = kinematics.far_end(self.robot, state.base_pose, state.q_arm)
         J_end = kinematics.offset_point_jacobian(kin.jacobian, offset)
         return Sense(
             base_pose=state.base_pose,

@@ -28,7 +28,6 @@ from mujoco import mjx
 from jaxwbc.control import kinematics
 from jaxwbc.control.pytree import static_field
 from jaxwbc.control.robot import N_JOINTS, N_WHEELS, Robot
-from jaxwbc.sim.kinematic_plant import far_end
 from jaxwbc.sim.plant import Sense
 
 GRAVITY = 9.81
@@ -110,7 +109,7 @@ class MjxPlant:
         data = state.data
         base_pose = data.qpos[:_BASE]
         q_arm = data.qpos[_BASE:_CONTROLLED]
-        kin, offset = far_end(self.robot, base_pose, q_arm)
+        kin, offset = kinematics.far_end(self.robot, base_pose, q_arm)
         base_velocity = data.qvel[:_BASE]
         # base twist (vx, vy, w) moved to the tool point, plus the arm's own twist
         lever = kin.p_world_tool[:2] - base_pose[:2]

@@ -54,7 +54,8 @@ def search(spec: tune_lib.TuneSpec, name: str, budget: float, *, progress=True) 
     from tqdm import tqdm
 
     _, base, _, _, forward = tune_lib._compiled(spec)
-    duration = tune_lib._duration(spec.scenario, spec.duration)
+    # a draw is one rollout per plant
+    duration = tune_lib._duration(spec.scenario, spec.duration) * len(spec.plants)
     selection = spec.population * spec.selection_draws * duration
     settings = max(spec.population, int((budget - selection) // (spec.randomisations * duration)))
     selection_keys = tune_lib._keys(spec, tune_lib.SELECTION, 0, spec.selection_draws)
@@ -121,7 +122,7 @@ def _cmaes(spec, losses_of, settings, dimensions):
                     bounds=np.tile([0.0, 1.0], (dimensions, 1)), population_size=size,
                     seed=spec.seed)  # fmt: skip
     every_z, every_loss = [], []
-    for generation in range(max(1, settings // size)):
+    for generation in range(max(1, round(settings / size))):  # the budget to half a generation
         unit = np.stack([optimizer.ask() for _ in range(size)])
         z, losses = losses_of(unit, 1 + generation)
         told = np.where(np.isfinite(losses), losses, np.nanmax(np.r_[losses, 1e6]) * 10)
@@ -171,14 +172,16 @@ def _held_out_table(spec, methods: dict) -> dict:
             "oscillating_draws": row["oscillating_draws"],
             "gains": {n: tune_lib.coordinate_value(n, row["params"]) for n in spec.tune},
         }
-    return {"held_out_draws": spec.held_out, "coordinates": list(spec.tune), "methods": table}
+    return {"held_out_draws": spec.held_out * len(spec.plants), "plants": list(spec.plants),
+            "coordinates": list(spec.tune), "methods": table}  # fmt: skip
 
 
 def markdown(comparison: dict) -> str:
     """The comparison as the README's table."""
     n = comparison["held_out_draws"]
     lines = [
-        f"{len(comparison['coordinates'])} coordinates; {n} held-out draws; ratios of mean "
+        f"{len(comparison['coordinates'])} coordinates; {n} held-out runs on the "
+        f"{tune_lib._runs_on(comparison.get('plants', ['kinematic']))}; ratios of mean "
         "loss with paired bootstrap 95% CIs.",
         "",
         "| method | settings | simulated s | wall s | loss / fixed [95% CI] | "

@@ -32,7 +32,8 @@ and its end on the same selection draws is reported, with the starts that ended 
 Spec (TOML), every key optional but `tune`:
 
     scenario = "straight"      # built-in name or scenario file
-    plant = "kinematic"        # or "mjx"
+    plant = "kinematic"        # "mjx", or a list: ["kinematic", "mjx"] runs every draw
+                               # on each, and the robust loss spans all their runs
     duration = 6.0             # s: override the scenario's duration
     tune = ["alpha_a", "alpha_d", "beta", "eta"]   # names of COORDINATES
     steps = 30
@@ -160,7 +161,7 @@ START_RANGES = {name: (c.low, c.high) for name, c in COORDINATES.items()}
 @dataclasses.dataclass(frozen=True)
 class TuneSpec:
     scenario: str = "straight"
-    plant: str = DEFAULT_PLANT
+    plants: tuple[str, ...] = (DEFAULT_PLANT,)  # every draw runs on each
     duration: float | None = 6.0
     tune: tuple[str, ...] = ("alpha_a", "alpha_d", "beta", "eta")
     steps: int = 30
@@ -232,7 +233,7 @@ def from_dict(data: dict, source: str = "tuning spec") -> TuneSpec:
         start.append((name, low, high))
     return TuneSpec(
         scenario=top.string("scenario", TuneSpec.scenario),
-        plant=top.choice("plant", DEFAULT_PLANT, PLANTS),
+        plants=_plants(top.get("plant", DEFAULT_PLANT), PLANTS),
         duration=None if duration is None else top.number("duration", duration, gt=0),
         tune=tuple(raw),
         steps=top.integer("steps", TuneSpec.steps, ge=1),
@@ -254,6 +255,19 @@ def from_dict(data: dict, source: str = "tuning spec") -> TuneSpec:
         method=top.choice("method", TuneSpec.method, METHODS),
         budget=top.optional_number("budget", gt=0),
     )
+
+
+def _plants(value, options: tuple[str, ...]) -> tuple[str, ...]:
+    """The spec's `plant`: one name or a non-empty list of distinct names."""
+    names = [value] if isinstance(value, str) else value
+    if (
+        not isinstance(names, list)
+        or not names
+        or len(set(map(str, names))) != len(names)
+        or any(name not in options for name in names)
+    ):
+        raise ConfigError("plant", value, f"one of {options} or a list of distinct ones")
+    return tuple(names)
 
 
 def load(path: str | Path | None) -> TuneSpec:
@@ -434,16 +448,20 @@ def make_loss(spec: TuneSpec):
     from jaxwbc.control.controller import Params
     from jaxwbc.sim import loop
 
-    scenario, plant = _scenario_and_plant(spec)
+    scenario, plants = _scenario_and_plants(spec)
     base = Params.default()
 
-    def one(params, key):
+    def one(params, key, plant):
         metrics = loop.rollout(scenario, params, plant, key, checkpoint=True)[0]
         loss = loss_of_metrics(spec, metrics._asdict(), params.tank.energy_min, scenario.duration)
         return loss, metrics
 
     def loss_of_params(params, keys):
-        losses, metrics = jax.vmap(lambda key: one(params, key))(keys)
+        # the draws of every plant in one batch: plant-major, so a draw's runs are
+        # `len(keys)` apart, and the CVaR is over the worst runs of all plants
+        runs = [jax.vmap(lambda key, plant=plant: one(params, key, plant))(keys)
+                for plant in plants]  # fmt: skip
+        losses, metrics = jax.tree.map(lambda *x: jax.numpy.concatenate(x), *runs)
         return robust_loss(spec, losses), (losses, metrics)
 
     def loss(z, keys):
@@ -452,14 +470,14 @@ def make_loss(spec: TuneSpec):
     return loss, loss_of_params, base
 
 
-def _scenario_and_plant(spec: TuneSpec):
+def _scenario_and_plants(spec: TuneSpec):
     from jaxwbc.sim import scenario as scenario_lib
     from jaxwbc.sim.plant import make_plant
 
     scenario = scenario_lib.load(spec.scenario)
     if spec.duration is not None:
         scenario = scenario.replace(duration=spec.duration)
-    return scenario, make_plant(spec.plant)
+    return scenario, [make_plant(name) for name in spec.plants]
 
 
 # key streams: training draws, held-out draws, selection draws, the baselines' draws
@@ -606,7 +624,8 @@ def tune(
         report["comparison"], picks = search.compare(spec, out, report, gradient,
                                                      progress=progress)  # fmt: skip
     elif spec.method != "gradient":
-        rollouts = spec.steps * spec.population * spec.randomisations * GRADIENT_COST
+        rollouts = (spec.steps * spec.population * spec.randomisations * len(spec.plants)
+                    * GRADIENT_COST)  # fmt: skip
         budget = spec.budget or rollouts * _duration(spec.scenario, spec.duration)
         row = search.search(spec, spec.method, budget, progress=progress)
         picks[spec.method] = row.pop("params")
@@ -725,13 +744,13 @@ def _compute(spec: TuneSpec, step_seconds, forward_seconds: float, seconds: floa
     """The gradient population's compute in simulated seconds: every rollout's duration,
     a gradient pass at its cost relative to a forward pass measured in this run (a step's
     wall time per rollout over the selection's), and the two selection passes."""
-    duration = _duration(spec.scenario, spec.duration)
+    duration, plants = _duration(spec.scenario, spec.duration), len(spec.plants)
     per_gradient = (np.median(step_seconds[1:] or step_seconds or [np.nan])
-                    / (spec.population * spec.randomisations))  # fmt: skip
-    per_forward = forward_seconds / (spec.population * spec.selection_draws)
+                    / (spec.population * spec.randomisations * plants))  # fmt: skip
+    per_forward = forward_seconds / (spec.population * spec.selection_draws * plants)
     ratio = float(per_gradient / per_forward) if per_forward > 0 else float("nan")
-    gradient_runs = spec.steps * spec.population * spec.randomisations
-    forward_runs = 2 * spec.population * spec.selection_draws
+    gradient_runs = spec.steps * spec.population * spec.randomisations * plants
+    forward_runs = 2 * spec.population * spec.selection_draws * plants
     return {
         "gradient_cost": ratio,  # one gradient rollout in forward rollouts
         "gradient_rollouts": gradient_runs,
@@ -760,7 +779,7 @@ def best_sweep(spec: TuneSpec, sweep: str | Path):
     text = files.read_text(folder / "spec.json", "sweep spec (is --sweep a sweep directory?)")
     swept = sweep_spec_lib.Spec.from_json(text)
     theirs = _runs(swept.scenario, swept.duration, swept.plant)
-    ours = _runs(spec.scenario, spec.duration, spec.plant)
+    ours = _runs(spec.scenario, spec.duration, spec.plants)
     if theirs != ours:
         raise ConfigError(
             "--sweep",
@@ -788,9 +807,15 @@ def _duration(scenario: str, duration: float | None) -> float:
     return float(scenario_lib.load(scenario).duration if duration is None else duration)
 
 
-def _runs(scenario: str, duration: float | None, plant: str) -> str:
-    """What a spec simulates, in words: the scenario, its duration (s), the plant."""
-    return f"scenario {scenario!r} for {_duration(scenario, duration):g} s on the {plant} plant"
+def _runs(scenario: str, duration: float | None, plant: str | tuple[str, ...]) -> str:
+    """What a spec simulates, in words: the scenario, its duration (s), the plant(s)."""
+    return f"scenario {scenario!r} for {_duration(scenario, duration):g} s on the {_runs_on(plant)}"
+
+
+def _runs_on(plant: str | tuple[str, ...] | list[str]) -> str:
+    """'kinematic plant', 'kinematic and mjx plants'."""
+    names = [plant] if isinstance(plant, str) else list(plant)
+    return " and ".join(names) + (" plant" if len(names) == 1 else " plants")
 
 
 def _read_columns(path: Path, settings: int) -> dict[str, np.ndarray]:
@@ -820,18 +845,23 @@ def _held_out(spec: TuneSpec, loss_of_params, candidates: dict) -> dict:
 
 
 def _evaluation(spec: TuneSpec, out: Path, candidates: dict) -> dict:
-    """`jaxwbc evaluate` of fixed and each {name: Params} on held-out draws."""
+    """`jaxwbc evaluate` of fixed and each {name: Params} on held-out draws, on each plant
+    (evaluation/, or evaluation/PLANT/ with several plants; {plant: report} then)."""
     from jaxwbc.evaluate import run as evaluate_lib
 
     named = {"fixed": candidates["paper_defaults"].fixed_admittance(), **candidates}
-    evaluation = {
-        "preset": "default", "plant": spec.plant, "draws": spec.evaluation_draws,
-        "seed": spec.seed + 1_000_003,  # never the training draws' stream
-        "resamples": 2000,
-        "scenarios": [{"name": spec.scenario, "operator": None, "duration": spec.duration}],
-    }  # fmt: skip
-    report = evaluate_lib.evaluate_controllers(evaluation, out / "evaluation", named)
-    return next(iter(report.values()))
+    reports = {}
+    for plant in spec.plants:
+        evaluation = {
+            "preset": "default", "plant": plant, "draws": spec.evaluation_draws,
+            "seed": spec.seed + 1_000_003,  # never the training draws' stream
+            "resamples": 2000,
+            "scenarios": [{"name": spec.scenario, "operator": None, "duration": spec.duration}],
+        }  # fmt: skip
+        folder = out / "evaluation" / (plant if len(spec.plants) > 1 else "")
+        report = evaluate_lib.evaluate_controllers(evaluation, folder, named)
+        reports[plant] = next(iter(report.values()))
+    return reports if len(spec.plants) > 1 else reports[spec.plants[0]]
 
 
 def _plot_loss(path: Path, history) -> None:
