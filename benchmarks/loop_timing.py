@@ -14,6 +14,7 @@ watchdogs run with thresholds too wide to trip, so that the controller runs in e
 cycle (a trip would latch it and make the later cycles cheaper).
 
 Run: python benchmarks/loop_timing.py [--steps 10000] [--rates 500 1000] [--pin CORE]
+     [--realtime]
 """
 
 from __future__ import annotations
@@ -72,7 +73,7 @@ class StillRobot:
 
 
 def measure(artifact: Path, rate: float, steps: int, pin: int | None, folder: Path,
-            robot_kind: str) -> dict:  # fmt: skip
+            robot_kind: str, realtime: bool = False) -> dict:  # fmt: skip
     robot = SimRobotProcess("shuttle")
     if robot_kind == "still":
         robot.start()
@@ -85,7 +86,7 @@ def measure(artifact: Path, rate: float, steps: int, pin: int | None, folder: Pa
     )  # fmt: skip
     log = LogProcess(folder / f"loop_{robot_kind}_{rate:g}.mcap", {"benchmark": True})
     loop = RealTimeLoop(robot, ArtifactBackend(artifact), rate=rate, watchdog=config, log=log,
-                        pin=pin)  # fmt: skip
+                        pin=pin, realtime=realtime)  # fmt: skip
     summary = loop.run(steps / rate)
     lateness = np.asarray(summary.lateness) * 1e6
     work = np.asarray(summary.work) * 1e6
@@ -105,6 +106,7 @@ def main() -> None:
     parser.add_argument("--steps", type=int, default=10_000)
     parser.add_argument("--rates", type=float, nargs="+", default=[500.0, 1000.0])
     parser.add_argument("--pin", type=int, default=None, help="pin the loop's thread")
+    parser.add_argument("--realtime", action="store_true", help="as `jaxwbc run --realtime`")
     args = parser.parse_args()
     with tempfile.TemporaryDirectory() as folder:
         folder = Path(folder)
@@ -115,7 +117,7 @@ def main() -> None:
               "/ max (us) | misses per 10k | controller steps |")  # fmt: skip
         print("|---|---:|---:|---:|---:|---:|")
         for robot_kind, rate in ((kind, rate) for kind in ("sim", "still") for rate in args.rates):
-            r = measure(artifact, rate, args.steps, args.pin, folder, robot_kind)
+            r = measure(artifact, rate, args.steps, args.pin, folder, robot_kind, args.realtime)
             j, w = r["jitter_us"], r["work_us"]
             print(f"| {robot_kind} | {rate:g} Hz | {j[0]:.0f} / {j[1]:.0f} / {j[2]:.0f} | "
                   f"{w[0]:.0f} / {w[1]:.0f} / {w[2]:.0f} / {w[3]:.0f} | "

@@ -65,7 +65,9 @@ HISTORY = 100_000  # cycles whose timings a summary keeps (200 s at 500 Hz)
 WARM_UP_STEPS = 50  # controller calls before the clock starts
 AGE_SAMPLING = 0.5  # s: how long the warm-up watches the sensors' ages
 AGE_MARGIN = 3.0  # default sensor-age bound / the oldest sample of the warm-up
-STEP_SHARE = 0.8  # of the period: a step slower than this (median) cannot hold the rate
+STEP_SHARE = 0.5  # of the period: a step slower than this (median) cannot hold the rate:
+#   the read, the guard, the send and the scheduler's jitter need the rest (measured on
+#   two cores: a 0.5-0.7 ms step held 500 Hz with 0.3-2% of the periods missed)
 REALTIME_PRIORITY = 80  # SCHED_FIFO, as ros2_control's controller manager (below the
 #   kernel's interrupt threads at 50-99 only in name: a PREEMPT_RT kernel's are at 50)
 SPIN = 3e-4  # s: the loop sleeps until this long before a cycle is due, then spins: a
@@ -286,7 +288,8 @@ class RealTimeLoop:
             self.startup_warning = (
                 f"this machine steps the controller in {1e6 * step:.0f} us (median of the "
                 f"warm-up), more than {STEP_SHARE:.0%} of the {1e6 * self.period:.0f} us "
-                "period: the deadline rule will trip; lower --rate or pin the loop (--pin)"
+                "period: this machine cannot hold the rate and the deadline rule will trip; "
+                "lower --rate"
             )
         return compiled
 

@@ -81,7 +81,11 @@ class WatchdogConfig:
     grip_filter: float = 0.05  # s: time constant of the low-pass on |F|
     command_ack_max_age: float | None = None  # default: 10 control periods
     comm_timeout: float | None = None  # default: 5 control periods
-    deadline_misses: int = 5
+    # 10 periods, the command-ack bound: a stall shorter than the drives may go without a
+    # new command is not a fault of the loop (a non-real-time kernel stalls a process by
+    # 5-15 ms now and then: measured on the simulated robot, README); a longer one, or a
+    # loop that cannot hold its rate, trips
+    deadline_misses: int = 10
     controller_faults: int = 3
     oscillation_limit: float = oscillation.DETECTION_THRESHOLD  # N
     oscillation_duration: float = oscillation.SUSTAINED_SECONDS
