@@ -15,7 +15,7 @@ controller step (admittance, CBF rows, tank row, QP), and the plant for 2 ms.
   trajectory (the same observations in, the commands compared).
 
 Run: python benchmarks/rollout.py [--devices 2] [--batches 1 64 1024 4096] [--quick]
-Prints a Markdown table (paste it into benchmarks/README_rollout.md). Numbers on a
+Prints a Markdown table (paste it into docs/benchmarks.md). Numbers on a
 shared 2-core machine are noisy: compare ratios from one run.
 """
 

@@ -526,7 +526,7 @@ def test_realtime_mode_takes_fifo_and_locked_memory_or_says_why_not(
 def test_a_default_run_on_the_simulated_robot_runs_the_controller_every_cycle(
     recorded_run, tmp_path
 ):
-    """`jaxwbc run --artifact c.jaxwbc --robot sim --duration 10` as the README has it
+    """`jaxwbc run --artifact c.jaxwbc --robot sim --duration 10` as docs/robot.md has it
     (the artifact: `jaxwbc export`'s defaults, the default Params), nothing relaxed: at
     its default 500 Hz the controller runs on at least 99% of the cycles and no rule
     trips. Where this machine cannot step the controller within the period (the start-up

@@ -2,7 +2,7 @@
 
 Float64 tolerances are the issue's (1e-8 on planted solutions and KKT residuals, 1e-7
 against the reference on controller QPs). Float32 tolerances are what the solver
-reaches (see benchmarks/README_qp.md): 1e-4 relative on planted QPs without nearly
+reaches (see docs/benchmarks.md): 1e-4 relative on planted QPs without nearly
 parallel rows; on controller QPs all solved, 1e-5 median, 99% within 1e-4 and the
 slack-dominated worst within 1e-3. Dense IK-sized QPs
 (`testing.dense_qps`, m > n: the slotted working set): 1e-8 relative against the

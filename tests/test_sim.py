@@ -175,7 +175,7 @@ def test_corridor_defaults_are_safe_and_passive(corridor):
     "variable admittance needs 0.4% MORE mean effort than the fixed one on the corridor "
     "(ratio 1.004; on the MJX plant it needs 2.4% less, see the MJX corridor test): the "
     "higher damping while decelerating costs about what the lower damping while "
-    "accelerating saves (benchmarks/README_rollout.md)",
+    "accelerating saves (docs/benchmarks.md)",
 )
 def test_corridor_variable_admittance_needs_less_effort(corridor):
     _, _, metrics, _ = corridor
@@ -344,7 +344,7 @@ def test_corridor_on_mjx_is_safe_passive_and_needs_less_effort(corridor_mjx, cor
     """The paper's headline claim on the default plant, plus the safety properties.
 
     Measured ratio of mean |F_h|, variable / fixed: about 0.976 on this plant (see
-    benchmarks/README_rollout.md); the tool path stays within 10 cm of the kinematic
+    docs/benchmarks.md); the tool path stays within 10 cm of the kinematic
     plant's closed loop over the whole 23 s run.
     """
     scenario, params, metrics, log = corridor_mjx

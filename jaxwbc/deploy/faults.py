@@ -1,7 +1,7 @@
 """Faults injected into the simulated robot: `--inject KIND@SECONDS[+DURATION]`.
 
 Each kind is what a real installation can suffer, and each has the watchdog rule that
-must catch it (`RULE`), so that the tests and the README's table are one list.
+must catch it (`RULE`), so that the tests and the table of docs/robot.md are one list.
 """
 
 from __future__ import annotations

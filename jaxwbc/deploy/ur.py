@@ -39,7 +39,7 @@ FT300, say) needs its own reader with the same frame transform.
 
 Not run against a UR10e (there is none here): the frames are tested against MuJoCo's
 kinematics of the shipped model, the sign convention (positive force along a push) is
-UR's documented one and must be checked on the robot (README: hardware checklist).
+UR's documented one and must be checked on the robot (docs/robot.md: the hardware checklist).
 """
 
 from __future__ import annotations

@@ -31,7 +31,7 @@ The grip rule's limit: the sensed force is not the person's pull, it also carrie
 load's inertia (a 5 kg plank decelerating with the admittance at 3 m/s^2 reads 15 N
 after the person has let go). A release while the load is slow or steady shows as the
 drop the rule looks for; a release while the robot decelerates hard does not, and on
-the simulated robot the rule did not catch one (measured: README). Compensating the
+the simulated robot the rule did not catch one (measured: docs/robot.md). Compensating the
 inertia (the pull = F_sensed + m a_load) needs the load's measured acceleration: not
 done; the commanded acceleration, differenced at the control rate, was too noisy.
 
@@ -83,7 +83,7 @@ class WatchdogConfig:
     comm_timeout: float | None = None  # default: 5 control periods
     # 10 periods, the command-ack bound: a stall shorter than the drives may go without a
     # new command is not a fault of the loop (a non-real-time kernel stalls a process by
-    # 5-15 ms now and then: measured on the simulated robot, README); a longer one, or a
+    # 5-15 ms now and then: measured on the simulated robot, docs/robot.md); a longer one, or a
     # loop that cannot hold its rate, trips
     deadline_misses: int = 10
     controller_faults: int = 3

@@ -177,7 +177,7 @@ def _held_out_table(spec, methods: dict) -> dict:
 
 
 def markdown(comparison: dict) -> str:
-    """The comparison as the README's table."""
+    """The comparison as a Markdown table (docs/results.md has one)."""
     n = comparison["held_out_draws"]
     lines = [
         f"{len(comparison['coordinates'])} coordinates; {n} held-out runs on the "

@@ -48,7 +48,7 @@ Spec (TOML), every key optional but `tune`:
     selection_draws = 8        # draws on which the final starts are compared
     method = "cmaes"           # what writes tuned_params.json: "gradient", or a baseline
                                # of jaxwbc.sweep.search ("halton", "random", "cmaes");
-                               # CMA-ES by default: it won at equal compute (README)
+                               # CMA-ES by default: it won at equal compute (docs/results.md)
     budget = 1e5               # simulated s of a baseline run alone (default: the
                                # population's compute at GRADIENT_COST)
     held_out = 8               # draws never used in training, for the final report
