@@ -130,3 +130,19 @@ def test_a_killed_loop_process_still_leaves_a_finished_log(tmp_path):
     commands = mcap_log.read(path)[1]["/jaxwbc/command"]
     assert [m["step"] for _, m in commands] == list(range(3000))
     assert commands[-1][1]["wheel_speeds"] == [2999 / 7] * 2
+
+
+def test_a_dead_writer_never_blocks_the_loop_and_close_says_it_failed(tmp_path):
+    """The writer killed mid-run: events (which go over the pipe, whose buffer a dead
+    reader never empties) and rows are counted as dropped, never waited for."""
+    log = log_process.LogProcess(tmp_path / "run.mcap", {})
+    log._process.kill()
+    log._process.join()
+    began = time.perf_counter()
+    for k in range(20_000):  # ~1 MB of events: far past a pipe's buffer
+        log.write("/jaxwbc/event", k, {"kind": "fault", "rule": "", "detail": "x" * 40})
+        log.write("/jaxwbc/command", k, {"step": k, "wheel_speeds": np.zeros(2)})
+    assert time.perf_counter() - began < 30
+    assert log.dropped >= 20_000
+    with pytest.raises(mcap_log.FileError, match="writer failed"):
+        log.close()

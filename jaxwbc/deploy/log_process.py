@@ -18,9 +18,13 @@ through a ring of fixed-size rows in shared memory:
   time and the fsync thread are `McapLog`'s.
 
 A ring that is full (the writer fell more than `capacity` rows behind) drops the new
-row and counts it: the loop never waits for the log. The count is written as an event
-when the log closes. If the loop's process dies (`kill -9`), the child sees its pipe
-close, drains the ring and finishes the file: the log then has its summary section.
+row and counts it: the loop never waits for the log (nor for a writer that died: its
+messages are counted as dropped, and `close` raises `FileError`). The row is published
+after it is written (the head advanced last), which x86's store order keeps for the
+reader; a weakly ordered CPU (ARM) would need a barrier there: not done. The count is
+written as an event when the log closes. If the loop's process dies (`kill -9`), the
+child sees its pipe close, drains the ring and finishes the file: the log then has its
+summary section.
 """
 
 from __future__ import annotations
@@ -145,7 +149,7 @@ class LogProcess:
 
     def write(self, topic: str, log_time_ns: int, message: dict) -> None:
         if topic in _FREE_TEXT:
-            self._pipe.send(("message", topic, log_time_ns, message))
+            self._send(("message", topic, log_time_ns, message))
             return
         leaves, values = flatten(message)
         key = (topic, leaves)
@@ -153,9 +157,9 @@ class LogProcess:
         if layout is None:
             layout = self._layouts[key] = len(self._sizes)
             self._sizes.append(Layout(leaves).size)
-            self._pipe.send(("layout", layout, topic, leaves))
+            self._send(("layout", layout, topic, leaves))
         if self._sizes[layout] > ROW:  # too large for a row: sent whole
-            self._pipe.send(("message", topic, log_time_ns, message))
+            self._send(("message", topic, log_time_ns, message))
             return
         head = int(self._counters[_HEAD])
         if head - int(self._counters[_TAIL]) >= self.capacity:
@@ -174,13 +178,22 @@ class LogProcess:
         self._header[slot] = (layout, log_time_ns)
         self._counters[_HEAD] = head + 1  # published: the row is complete
 
+    def _send(self, item) -> None:
+        """Over the pipe, unless the writer is gone: a dead writer's pipe fills, and a
+        full pipe would block the loop (it is counted as dropped instead; `close` says
+        the writer failed)."""
+        if self._process.is_alive():
+            self._pipe.send(item)
+        else:
+            self.dropped += 1
+
     def close(self) -> None:
         """Drain, finish the file (`McapLog.close`), wait for the writer."""
         if self._closed:
             return
         self._closed = True
         try:
-            self._pipe.send(("close", int(self._counters[_HEAD]), self.dropped))
+            self._send(("close", int(self._counters[_HEAD]), self.dropped))
             self._process.join()
         finally:
             self._release()
