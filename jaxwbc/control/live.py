@@ -52,6 +52,14 @@ def in_line(function, sizes, dtype):
     return wrapped
 
 
+def command_point_speeds(robot: Robot, obs: Observation, command: Command) -> jax.Array:
+    """(2,) m/s: `command`'s tool-point and far-end speeds at `obs`'s pose, computed in
+    the step's own call (the artifact's and `Controller`'s), where they share its
+    kinematics: what a speed guard bounds."""
+    qdot = jnp.concatenate([command.wheel_speeds, command.joint_speeds])
+    return point_speeds(robot, obs.base_pose, obs.q_arm, qdot)
+
+
 class _Packing:
     """Where each leaf of a pytree lies in one flat vector of `dtype` (ints and bools
     travel as floats: exact for the controller's flags and counters)."""
@@ -161,8 +169,7 @@ class Controller:
         def packed(obs_vector, state_vector):
             now = observations.unpack(obs_vector)
             command, new_state, info = step(params, robot, states.unpack(state_vector), now, dt)
-            qdot = jnp.concatenate([command.wheel_speeds, command.joint_speeds])
-            speeds = point_speeds(robot, now.base_pose, now.q_arm, qdot)
+            speeds = command_point_speeds(robot, now, command)
             return states.pack_traced(new_state), outputs.pack_traced((command, info, speeds))
 
         compiled = jax.jit(in_line(packed, (states.size, outputs.size), dtype))

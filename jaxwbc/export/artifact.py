@@ -58,8 +58,7 @@ import numpy as np
 
 from jaxwbc import __version__, files, params_file
 from jaxwbc.control import controller as ctl
-from jaxwbc.control import kinematics
-from jaxwbc.control.live import in_line
+from jaxwbc.control.live import command_point_speeds, in_line
 from jaxwbc.control.robot import N_JOINTS, N_WHEELS, Robot
 from jaxwbc.errors import ArtifactError, ConfigError
 from jaxwbc.export.packing import flatten, layout, pack, unflatten, unpack
@@ -134,14 +133,6 @@ def _templates(params, robot, max_obstacles, dtype):
     return head | flatten("obs", obs), obs, ctl.init(params, robot, obs)
 
 
-def _point_speeds(robot: Robot, obs: ctl.Observation, command: ctl.Command):
-    """The command's tool and far-end speeds at the observation's pose: the runtime's
-    speed guard bounds them, and computed here they share the step's kinematics and
-    its call (one compiled call a cycle)."""
-    qdot = jnp.concatenate([command.wheel_speeds, command.joint_speeds])
-    return kinematics.point_speeds(robot, obs.base_pose, obs.q_arm, qdot)
-
-
 def build_function(params: ctl.Params, robot: Robot, variant: str, max_obstacles: int, dtype):
     """The packed step that gets exported, and the layouts of its four vectors."""
     input_named, obs_template, state_template = _templates(params, robot, max_obstacles, dtype)
@@ -162,7 +153,7 @@ def build_function(params: ctl.Params, robot: Robot, variant: str, max_obstacles
         state = jax.tree.map(lambda a, b: jnp.where(named["reset"], a, b), fresh, given)
         command, new_state, info = ctl.step(p, robot, state, obs, named["dt"])
         output = flatten("command", command) | flatten("info", info)
-        output["guard.point_speeds"] = _point_speeds(robot, obs, command)
+        output["guard.point_speeds"] = command_point_speeds(robot, obs, command)
         return pack(flatten("state", new_state), dtype), pack(output, dtype)
 
     zero = ctl.Command(jnp.zeros(N_WHEELS, dtype), jnp.zeros(N_JOINTS, dtype))
@@ -170,7 +161,7 @@ def build_function(params: ctl.Params, robot: Robot, variant: str, max_obstacles
         lambda: (
             flatten("command", zero)
             | flatten("info", ctl.step(params, robot, state_template, obs_template, 0.002)[2])
-            | {"guard.point_speeds": _point_speeds(robot, obs_template, zero)}
+            | {"guard.point_speeds": command_point_speeds(robot, obs_template, zero)}
         )
     )
     layouts["output"] = layout(output_named, {**_COMMAND_DOC, **_INFO_DOC})
