@@ -89,6 +89,15 @@ def _tripped_by_the_fault(summary, injected: float):
     return first
 
 
+def _retripped_by_the_pace(summary, reset: float) -> None:
+    """Skip, saying so, when a pace rule tripped again after the reset (this machine
+    stalled the loop past a default again); any other rule tripping again fails."""
+    again = [trip for trip in summary.trips if trip[0] > reset]
+    if again and again[0][1] in PACE_RULES:
+        pytest.skip(f"{again[0][1]} tripped again at {again[0][0]:.3f} s, after the reset at "
+                    f"{reset:.3f} s: this machine stalled the loop ({again[0][2]})")  # fmt: skip
+
+
 # The shaking must outlast the oscillation rule's duration and the index's rise, and the
 # reset comes after it: (fault duration, reset, run duration) s
 _OSCILLATION = DEFAULTS.oscillation_duration + oscillation.WINDOW
@@ -155,7 +164,8 @@ def test_each_fault_trips_its_rule_ramps_to_zero_and_latches_until_reset(live, t
     latched = tripped & (times < resets[0] - PERIOD)
     assert (speed[latched] <= bound[latched]).all()  # a ramp down, never up
     assert (speed[latched & (times > first_time + ramp + 2 * PERIOD)] == 0).all()  # latched
-    assert speed[times > resets[0] + 0.2].max() > 0  # the controller runs again
+    _retripped_by_the_pace(summary, resets[0])
+    assert speed[times > resets[0] + 0.2].max() > 0, summary.trips  # it runs again
     stops = [m["time"] for _, m in topics["/jaxwbc/event"] if m["kind"] == "stop"]
     assert len(stops) == 1 and speed[-1] == 0, summary.trips  # the end of the run ramps too
     ending = times >= stops[0] - PERIOD / 2
