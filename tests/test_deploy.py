@@ -155,21 +155,32 @@ def test_each_fault_trips_its_rule_ramps_to_zero_and_latches_until_reset(live, t
     times, commands = _commands(topics)
     assert np.isfinite(commands).all()  # nothing non-finite is ever sent
     speed = np.max(np.abs(commands), axis=1)
-    tripped = times >= first_time + PERIOD
-    at_trip = speed[np.argmax(times >= first_time) - 1]
+    # Each cycle's mode as the loop logged it: a late cycle's step time lags the clock,
+    # so the windows are cut by mode, not by the events' times.
+    modes = {m["step"]: m["mode"] for _, m in topics["/jaxwbc/info"]}
+    stopped = np.array([modes[m["step"]] != watchdog_lib.RUNNING
+                        for _, m in topics["/jaxwbc/command"]])  # fmt: skip
+    starts = np.flatnonzero(stopped & ~np.concatenate([[False], stopped[:-1]]))
+    ends = [start + (np.argmax(~stopped[start:]) if not stopped[start:].all() else
+                     len(stopped) - start) for start in starts]  # fmt: skip
+    assert times[starts[0]] >= first_time - PERIOD, (times[starts[0]], first_time)
     ramp = loop.safe_stop.config.ramp_time_max
-    bound = at_trip * np.clip(1 - (times - first_time - PERIOD) / ramp, 0, 1) + 1e-12
+    for start, end in zip(starts, ends, strict=True):  # the fault's stop, and any later one
+        elapsed = times[start:end] - times[start]
+        bound = speed[start - 1] * np.clip(1 - (elapsed - PERIOD) / ramp, 0, 1) + 1e-12
+        assert (speed[start:end] <= bound).all(), (times[start], summary.trips)  # never up
+        assert (speed[start:end][elapsed > ramp + 2 * PERIOD] == 0).all()  # then latched
     resets = [m["time"] for _, m in topics["/jaxwbc/event"] if m["kind"] == "reset"]
     assert len(resets) == 1, topics["/jaxwbc/event"]
-    latched = tripped & (times < resets[0] - PERIOD)
-    assert (speed[latched] <= bound[latched]).all()  # a ramp down, never up
-    assert (speed[latched & (times > first_time + ramp + 2 * PERIOD)] == 0).all()  # latched
+    back = ends[0]
+    assert back < len(stopped), "the reset did not restart the loop"
     _retripped_by_the_pace(summary, resets[0])
-    assert speed[times > resets[0] + 0.2].max() > 0, summary.trips  # it runs again
+    # It runs again. After a reset the scripted operator, who kept walking while the
+    # robot was latched, may pull past an interaction limit; that stop ramps too (above).
+    assert speed[back:][~stopped[back:]].max() > 0, summary.trips
     stops = [m["time"] for _, m in topics["/jaxwbc/event"] if m["kind"] == "stop"]
-    assert len(stops) == 1 and speed[-1] == 0, summary.trips  # the end of the run ramps too
-    ending = times >= stops[0] - PERIOD / 2
-    assert (np.diff(speed[ending]) <= 1e-12).all()
+    again = any(trip[0] > resets[0] for trip in summary.trips)
+    assert speed[-1] == 0 and len(stops) == (0 if again else 1), summary.trips
 
 
 def test_a_latched_stop_refuses_a_reset_while_its_rule_still_trips(live, tmp_path):
