@@ -66,7 +66,7 @@ import quadprog  # noqa: E402
 import scipy.sparse as sparse  # noqa: E402
 
 from jaxwbc import testing  # noqa: E402
-from jaxwbc.control import qp  # noqa: E402
+from jaxwbc.control import qp, qp_native  # noqa: E402
 
 jax.config.update("jax_enable_x64", True)
 
@@ -273,33 +273,39 @@ def best_of(fn, repeats):
 
 
 def jax_rows(data, dtype, repeats, latency_count, options=qp.Options(), batches=(1024, 4096)):  # noqa: B008
-    """jaxwbc rows: jitted at batch 1 (one call per instance), and vmapped."""
+    """jaxwbc rows, for each backend built here: jitted at batch 1 (one call per
+    instance), and vmapped."""
     args = [jnp.asarray(v, dtype) for v in data]
     count = len(args[1])
     rows = []
-    solve = functools.partial(qp.solve, options=options)
-    single = jax.jit(solve)
+    backends = ("native", "jax") if qp_native.available() else ("jax",)
     instances = [[a[i] for a in args] for i in range(min(latency_count, count))]
+    for backend in backends:
+        solve = functools.partial(qp.solve, options=options, backend=backend)
+        single = jax.jit(solve)
 
-    def run_single():
-        for one in instances:
-            out = single(*one)
-        jax.block_until_ready(out)
+        def run_single(single=single):
+            for one in instances:
+                out = single(*one)
+            jax.block_until_ready(out)
 
-    t = best_of(run_single, repeats) / len(instances)
-    xs = np.stack([np.asarray(single(*one).x) for one in instances])
-    rows.append((f"jaxwbc jit, batch 1 ({jnp.dtype(dtype).name})", t, xs, slice(0, len(instances))))
-    batched = jax.jit(jax.vmap(solve))
-    for batch in batches:
-        if batch > count:
-            continue
-        part = [a[:batch] for a in args]
-        t = best_of(lambda part=part: jax.block_until_ready(batched(*part)), repeats) / batch
-        sol = batched(*part)
-        status = np.asarray(sol.status)
-        name = f"jaxwbc vmap, batch {batch} ({jnp.dtype(dtype).name})"
-        its = np.asarray(sol.iterations)
-        rows.append((name, t, np.asarray(sol.x), slice(0, batch), status, its))
+        label = f"jaxwbc {backend}"
+        t = best_of(run_single, repeats) / len(instances)
+        xs = np.stack([np.asarray(single(*one).x) for one in instances])
+        name = f"{label} jit, batch 1 ({jnp.dtype(dtype).name})"
+        rows.append((name, t, xs, slice(0, len(instances))))
+        batched = jax.jit(jax.vmap(solve))
+        for batch in batches:
+            if batch > count:
+                continue
+            part = [a[:batch] for a in args]
+            run = functools.partial(lambda f, part: jax.block_until_ready(f(*part)), batched, part)
+            t = best_of(run, repeats) / batch
+            sol = batched(*part)
+            status = np.asarray(sol.status)
+            name = f"{label} vmap, batch {batch} ({jnp.dtype(dtype).name})"
+            its = np.asarray(sol.iterations)
+            rows.append((name, t, np.asarray(sol.x), slice(0, batch), status, its))
     return rows
 
 
@@ -439,14 +445,16 @@ def dense_table(args, repeats, rate, n, m):
         f"active); reference KKT-verified on {100 * data.verified.mean():.1f}%\n"
     )
     print_table(rows, data.x, times[rows[0][0]])
-    status = rows[-1][4]
-    ill = data.cond[: len(status)] >= 1e10
-    err = np.abs(rows[-1][2] - data.x).max(1) / (1.0 + np.abs(data.x).max(1))
-    print(
-        f"\njaxwbc vmap: SOLVED on {100 * np.mean(status == qp.SOLVED):.1f}%; relative error "
-        f"max {err.max():.1e} (cond(P) < 1e10: {err[~ill].max():.1e}; = 1e10: "
-        f"{err[ill].max():.1e}). DAQP's own setup + solve: {times['DAQP own'] * 1e6:.1f} us/QP."
-    )
+    for row in (r for r in rows if len(r) > 4):
+        status = row[4]
+        ill = data.cond[: len(status)] >= 1e10
+        err = np.abs(row[2] - data.x).max(1) / (1.0 + np.abs(data.x).max(1))
+        print(
+            f"\n{row[0]}: SOLVED on {100 * np.mean(status == qp.SOLVED):.1f}%; relative error "
+            f"max {err.max():.1e} (cond(P) < 1e10: {err[~ill].max():.1e}; = 1e10: "
+            f"{err[ill].max():.1e})."
+        )
+    print(f"DAQP's own setup + solve: {times['DAQP own'] * 1e6:.1f} us/QP.")
     print_limit(rows, n, m, 0, True, rate)
 
 

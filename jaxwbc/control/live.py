@@ -17,6 +17,7 @@ import jax.numpy as jnp
 import numpy as np
 from jax import lax
 
+from jaxwbc.control import qp
 from jaxwbc.control.controller import Command, Info, Observation, Params, State, init, step
 from jaxwbc.control.kinematics import point_speeds
 from jaxwbc.control.robot import Robot
@@ -34,7 +35,8 @@ def in_line(function, sizes, dtype):
     count is computed from the input (1; 2 when its first entry is NaN) and the inputs
     ride in the loop's state behind a select XLA cannot resolve. Neither changes the
     result: the inputs reach the body unchanged on every trip, so the output is the
-    function's exactly; the loop only changes how the step is scheduled.
+    function's exactly; the loop only changes how the step is scheduled. The step's QP
+    runs the JAX backend (`qp.using_backend`): a custom call would split the kernel.
     """
 
     def wrapped(*args):
@@ -47,7 +49,8 @@ def in_line(function, sizes, dtype):
 
         zeros = tuple(jnp.zeros((size,), dtype) for size in sizes)
         state = (jnp.int32(0), tuple(args), zeros)
-        return lax.while_loop(lambda carry: carry[0] < trips, body, state)[2]
+        with qp.using_backend("jax"):
+            return lax.while_loop(lambda carry: carry[0] < trips, body, state)[2]
 
     return wrapped
 

@@ -87,8 +87,12 @@ Examples:
 
 from __future__ import annotations
 
+import contextlib
+import contextvars
 import dataclasses
 import functools
+import os
+import sys
 from typing import NamedTuple
 
 import jax
@@ -96,7 +100,7 @@ import jax.numpy as jnp
 import numpy as np
 from jax import lax
 
-from jaxwbc.control import linalg
+from jaxwbc.control import linalg, qp_native
 from jaxwbc.errors import ConfigError
 
 __all__ = [
@@ -107,7 +111,9 @@ __all__ = [
     "SOLVED",
     "Options",
     "Solution",
+    "backend_in_effect",
     "solve",
+    "using_backend",
 ]
 
 SOLVED = 0
@@ -670,12 +676,72 @@ def _kernel(nb: int, options: Options):
     return kernel
 
 
-def _gi_solve(rows: _Rows, z0, nb, act0, options: Options) -> _State:
+BACKENDS = ("jax", "native")
+"""The implementations of the add/drop loop: `jax` (this module; the reference and the
+GPU path) and `native` (`qp_native`: C++ behind the XLA FFI, CPU only). They share
+everything else, the gradient included, and agree to rounding."""
+_BACKEND_ENV = "JAXWBC_QP_BACKEND"
+_scoped_backend: contextvars.ContextVar[str | None] = contextvars.ContextVar(
+    "jaxwbc_qp_backend", default=None
+)
+_noted: list[bool] = []
+
+
+@contextlib.contextmanager
+def using_backend(backend: str):
+    """Solve with `backend` inside the block where `solve` is given none. The choice is
+    made when a function is traced, so a jitted function keeps the backend it was traced
+    with; the exported artifact and `jaxwbc.Controller` are traced under
+    `using_backend("jax")`, so that their step holds no custom call."""
+    _check_backend("backend", backend, BACKENDS)
+    token = _scoped_backend.set(backend)
+    try:
+        yield
+    finally:
+        _scoped_backend.reset(token)
+
+
+def _check_backend(field: str, value, allowed) -> None:
+    if value not in allowed:
+        raise ConfigError(field, value, " or ".join(repr(a) for a in allowed))
+
+
+def backend_in_effect(backend: str | None = None) -> str:
+    """The backend `solve` uses: `backend` if given, else that of `using_backend`, else
+    the environment's `JAXWBC_QP_BACKEND` (auto, jax or native; auto if unset). Auto is
+    native where the library is built and jax computes on the CPU, else jax, with a
+    one-line note where the library is missing."""
+    if backend is None:
+        backend = _scoped_backend.get()
+    if backend is None:
+        backend = os.environ.get(_BACKEND_ENV, "auto")
+        _check_backend(_BACKEND_ENV, backend, ("auto", *BACKENDS))
+    _check_backend("backend", backend, ("auto", *BACKENDS))
+    if backend == "auto":
+        if jax.default_backend() != "cpu":
+            return "jax"
+        if not qp_native.available():
+            if not _noted:
+                _noted.append(True)
+                reason = qp_native.unavailable_reason()
+                print(f"jaxwbc: the JAX QP is used: {reason}", file=sys.stderr)
+            return "jax"
+        return "native"
+    if backend == "native" and not qp_native.available():
+        raise ConfigError("backend", backend, f"'jax' here: {qp_native.unavailable_reason()}")
+    return backend
+
+
+def _gi_solve(rows: _Rows, z0, nb, act0, options: Options, backend: str) -> _State:
     _, dep_tol = options.tolerances(z0.dtype)
     st = _cold_state(rows, z0, nb) if act0 is None else _warm_state(rows, z0, nb, act0, dep_tol)
     # l > u on a row can never be met; say so before iterating.
     status = jnp.where(jnp.any(rows.lo > rows.hi), PRIMAL_INFEASIBLE, st.status)
-    return _kernel(nb, options)(rows, z0, st._replace(status=status.astype(jnp.int32)))
+    st = st._replace(status=status.astype(jnp.int32))
+    if backend == "native":
+        steps = options.refinement(z0.dtype)
+        return qp_native.iterate(rows, z0, st, nb, dep_tol, options.max_iter, steps)
+    return _kernel(nb, options)(rows, z0, st)
 
 
 def _bad_input(P, q, A, l, u, lb, ub):
@@ -709,7 +775,7 @@ def _row_norms(C):
     return jnp.where(norm > 0.0, norm, 1.0)
 
 
-def _forward(P, q, A, l, u, lb, ub, row_state0, options: Options) -> Solution:
+def _forward(P, q, A, l, u, lb, ub, row_state0, options: Options, backend: str) -> Solution:
     dtype = q.dtype
     m, n = A.shape
     has_box = lb is not None
@@ -745,7 +811,7 @@ def _forward(P, q, A, l, u, lb, ub, row_state0, options: Options) -> Solution:
     thr_hi = tol * (scale + jnp.where(jnp.isfinite(hi), jnp.abs(hi), 0.0))
     rows = _Rows(C=C, lo=lo, hi=hi, norm=norm, thr_lo=thr_lo, thr_hi=thr_hi, fixed=lo == hi)
 
-    st = _gi_solve(rows, z0, nb, row_state0, options)
+    st = _gi_solve(rows, z0, nb, row_state0, options, backend)
 
     # Back to x and to OSQP multipliers: z - z0 = C' lam + lam_box means
     # P x + q = A' lam + sqrt(P) lam_box, so y = -lam and y_box = -sqrt(P) lam_box.
@@ -776,17 +842,17 @@ def _forward(P, q, A, l, u, lb, ub, row_state0, options: Options) -> Solution:
     )
 
 
-@functools.partial(jax.custom_vjp, nondiff_argnums=(8,))
-def _solve(P, q, A, l, u, lb, ub, row_state0, options):
-    return _forward(P, q, A, l, u, lb, ub, row_state0, options)
+@functools.partial(jax.custom_vjp, nondiff_argnums=(8, 9))
+def _solve(P, q, A, l, u, lb, ub, row_state0, options, backend):
+    return _forward(P, q, A, l, u, lb, ub, row_state0, options, backend)
 
 
-def _solve_fwd(P, q, A, l, u, lb, ub, row_state0, options):
-    sol = _forward(P, q, A, l, u, lb, ub, row_state0, options)
+def _solve_fwd(P, q, A, l, u, lb, ub, row_state0, options, backend):
+    sol = _forward(P, q, A, l, u, lb, ub, row_state0, options, backend)
     return sol, (P, A, lb is not None, sol)
 
 
-def _solve_bwd(options, res, cot):
+def _solve_bwd(options, backend, res, cot):
     """VJP by one solve with the KKT matrix of the final active set.
 
     With S the active rows (box rows appended as unit rows) and b_S their active
@@ -849,6 +915,7 @@ def solve(
     *,
     warm_start: Solution | None = None,
     options: Options = Options(),  # frozen and hashable: a safe default
+    backend: str | None = None,
 ) -> Solution:
     """Solve min 1/2 x'Px + q'x s.t. l <= Ax <= u, lb <= x <= ub, exactly.
 
@@ -864,6 +931,7 @@ def solve(
         warm_start: a previous `Solution` of a problem of the same shapes; its active
             set is the starting working set when it is dual feasible.
         options: static `Options`.
+        backend: "jax" or "native" (`BACKENDS`); None means `backend_in_effect()`.
 
     Returns:
         The `Solution`; `status` says whether it is exact (`SOLVED`).
@@ -909,4 +977,4 @@ def solve(
             raise ConfigError(
                 "warm_start.active", row_state0.shape, "a Solution of the same shapes"
             )
-    return _solve(P, q, A, l, u, lb, ub, row_state0, options)
+    return _solve(P, q, A, l, u, lb, ub, row_state0, options, backend_in_effect(backend))

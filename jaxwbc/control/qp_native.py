@@ -1,0 +1,85 @@
+"""The native backend of `qp`: its Goldfarb–Idnani loop in C++ behind the XLA FFI.
+
+`qp_native.cc` is `qp._iterate` (the add/drop steps, then the refinement) for a whole
+batch in one custom call: under `jax.vmap` the call receives the batch (`vmap_method=
+"broadcast_all"`) and runs each instance for exactly the steps it needs, where the JAX
+backend's lanes (`qp._iterate_many`) come close to that at the cost of gathers and
+scatters. Everything around the loop stays in JAX and is shared by both backends: the
+scaling, the warm start, the sanitising of bad input, the back-transform and the
+implicit gradient (`qp._solve_bwd` reads only the solution). So the backends agree to
+rounding and the gradient needs nothing from C++.
+
+`pip install .` compiles it (`setup.py`; the FFI's headers come with jaxlib, a build
+requirement). Where that failed (no compiler), `available()` is False, `unavailable_reason`
+says why and `qp` uses the JAX backend. The library is found next to this module and
+registered with XLA on first use, in every process that uses it (Ray workers included).
+"""
+
+from __future__ import annotations
+
+import ctypes
+import functools
+import importlib.machinery
+import pathlib
+
+import jax
+import jax.numpy as jnp
+import numpy as np
+
+TARGET = "jaxwbc_qp_iterate"
+_STEM = "_qp_native"
+
+
+def _library_path() -> pathlib.Path | None:
+    here = pathlib.Path(__file__).parent
+    for suffix in importlib.machinery.EXTENSION_SUFFIXES:
+        path = here / f"{_STEM}{suffix}"
+        if path.exists():
+            return path
+    return None
+
+
+@functools.cache
+def _load() -> tuple[bool, str]:
+    path = _library_path()
+    if path is None:
+        return False, "the native QP library was not built (pip install . builds it with g++)"
+    try:
+        library = ctypes.CDLL(str(path))
+        handler = jax.ffi.pycapsule(library.JaxwbcQpIterate)
+        jax.ffi.register_ffi_target(TARGET, handler, platform="cpu")
+    except (OSError, AttributeError) as error:  # a broken or foreign build
+        return False, f"the native QP library {path.name} did not load: {error}"
+    return True, ""
+
+
+def available() -> bool:
+    """Whether the native library is built and registered in this process."""
+    return _load()[0]
+
+
+def unavailable_reason() -> str:
+    """Why `available()` is False ("" when it is True)."""
+    return _load()[1]
+
+
+def iterate(rows, z0, st0, nb: int, dep_tol: float, max_iter: int, refine_steps: int):
+    """`qp._iterate(rows, z0, nb, options, st0)` in C++: the state after the loop and
+    the refinement (a `qp._State`; `p`, `p_sgn` and `y_p` are the loop's start values,
+    which nothing reads after it)."""
+    if not available():
+        raise RuntimeError(unavailable_reason())
+    dtype = z0.dtype
+    packed_rows = jnp.stack(
+        [rows.lo, rows.hi, rows.norm, rows.thr_lo, rows.thr_hi, rows.fixed.astype(dtype)], axis=-1
+    )
+    state_in = (st0.z, st0.lam, st0.M, st0.N, st0.srow, st0.sact, st0.act)
+    shapes = [jax.ShapeDtypeStruct(a.shape, a.dtype) for a in state_in]
+    shapes += [jax.ShapeDtypeStruct(st0.status.shape, jnp.int32)] * 2  # it, status
+    call = jax.ffi.ffi_call(TARGET, shapes, vmap_method="broadcast_all")
+    z, lam, M, N, srow, sact, act, it, status = call(
+        rows.C, packed_rows, z0, *state_in, st0.status.astype(jnp.int32),
+        nb=np.int64(nb), dep_tol=np.float64(dep_tol), max_iter=np.int64(max_iter),
+        refine_steps=np.int64(refine_steps),
+    )  # fmt: skip
+    return st0._replace(z=z, lam=lam, M=M, N=N, srow=srow, sact=sact, act=act, it=it, status=status)
