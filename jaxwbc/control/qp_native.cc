@@ -442,28 +442,17 @@ ffi::Error run(ffi::ThreadPool pool, ffi::AnyBuffer C, ffi::AnyBuffer rows, ffi:
   return ffi::Error::Success();
 }
 
-ffi::Error Iterate(ffi::ThreadPool pool, ffi::AnyBuffer C, ffi::AnyBuffer rows, ffi::AnyBuffer z0, ffi::AnyBuffer z,
-                   ffi::AnyBuffer lam, ffi::AnyBuffer M, ffi::AnyBuffer N, ffi::AnyBuffer srow,
-                   ffi::AnyBuffer sact, ffi::AnyBuffer act, ffi::AnyBuffer status, int64_t nb,
-                   double dep_tol, int64_t max_iter, int64_t refine_steps,
-                   ffi::Result<ffi::AnyBuffer> z_out, ffi::Result<ffi::AnyBuffer> lam_out,
-                   ffi::Result<ffi::AnyBuffer> M_out, ffi::Result<ffi::AnyBuffer> N_out,
-                   ffi::Result<ffi::AnyBuffer> srow_out, ffi::Result<ffi::AnyBuffer> sact_out,
-                   ffi::Result<ffi::AnyBuffer> act_out, ffi::Result<ffi::AnyBuffer> it_out,
-                   ffi::Result<ffi::AnyBuffer> status_out) {
+// The handler: `run` for the dtype of C (the other buffers' types follow from it).
+auto Iterate = [](ffi::ThreadPool pool, ffi::AnyBuffer C, auto... rest) -> ffi::Error {
   switch (C.element_type()) {
     case ffi::DataType::F64:
-      return run<double>(pool, C, rows, z0, z, lam, M, N, srow, sact, act, status, nb, dep_tol,
-                         max_iter, refine_steps, z_out, lam_out, M_out, N_out, srow_out,
-                         sact_out, act_out, it_out, status_out);
+      return run<double>(pool, C, rest...);
     case ffi::DataType::F32:
-      return run<float>(pool, C, rows, z0, z, lam, M, N, srow, sact, act, status, nb, dep_tol,
-                        max_iter, refine_steps, z_out, lam_out, M_out, N_out, srow_out,
-                        sact_out, act_out, it_out, status_out);
+      return run<float>(pool, C, rest...);
     default:
       return ffi::Error::InvalidArgument("qp_native: float32 or float64 only");
   }
-}
+};
 
 }  // namespace
 
