@@ -67,12 +67,12 @@ struct State {
 // Scratch vectors of one instance, sized once per call.
 template <typename T>
 struct Work {
-  std::vector<T> w, v_lo, v_hi, c_p, n_p, Nn, ru_g, tmp, ct_r, d, ru, ratios, v, m_c, c_hat;
+  std::vector<T> inv_norm, w, v_lo, v_hi, c_p, n_p, Nn, ru_g, tmp, ct_r, d, ru, ratios, v, m_c, c_hat;
   std::vector<T> b, b_s, res, cand, res_c, zt, fr;
   std::vector<int32_t> srow_old;
   Work(int m, int n, int nb, int K) {
     int R = m + nb, E = K + nb;
-    for (auto* a : {&w, &v_lo, &v_hi}) a->resize(R);
+    for (auto* a : {&inv_norm, &w, &v_lo, &v_hi}) a->resize(R);
     for (auto* a : {&c_p, &n_p, &tmp, &ct_r, &d, &c_hat, &zt, &fr}) a->resize(n);
     for (auto* a : {&Nn, &ru_g, &v, &m_c, &b_s, &res, &cand, &res_c}) a->resize(K);
     for (auto* a : {&ru, &ratios}) a->resize(E);
@@ -125,8 +125,8 @@ void step(const Problem<T>& pr, State<T>& st, T dep_tol, Work<T>& wk) {
   T best = -inf;
   for (int i = 0; i < R; ++i) {
     T lo_gap = pr.lo(i) - wk.w[i], hi_gap = wk.w[i] - pr.hi(i);
-    wk.v_lo[i] = lo_gap > pr.thr_lo(i) ? lo_gap / pr.norm(i) : T(0);
-    wk.v_hi[i] = hi_gap > pr.thr_hi(i) ? hi_gap / pr.norm(i) : T(0);
+    wk.v_lo[i] = lo_gap > pr.thr_lo(i) ? lo_gap * wk.inv_norm[i] : T(0);
+    wk.v_hi[i] = hi_gap > pr.thr_hi(i) ? hi_gap * wk.inv_norm[i] : T(0);
     T viol = st.act[i] != 0 ? T(0) : std::max(wk.v_lo[i], wk.v_hi[i]);
     if (viol > best) best = viol, p_new = i;
   }
@@ -404,6 +404,8 @@ ffi::Error run(ffi::ThreadPool pool, ffi::AnyBuffer C, ffi::AnyBuffer rows, ffi:
       State<T> st{zo + b * n, lo + b * E, Mo + b * K * K, No + b * Ks * n,
                   so + b * Ks, sao + b * S, ao + b * R};
       st.status = status_in[b];
+      // the violations' scale, once per instance: a product per row and step, not a division
+      for (int i = 0; i < R; ++i) wk.inv_norm[i] = T(1) / pr.norm(i);
       while (st.status == kRunning && st.it < max_iter) step(pr, st, T(dep_tol), wk);
       if (st.status == kRunning) st.status = kMaxIter;
       refine(pr, st, int(refine_steps), wk);
