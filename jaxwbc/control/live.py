@@ -75,10 +75,17 @@ class _Packing:
         self.offsets = np.concatenate([[0], np.cumsum(self.sizes)]).astype(int)
         self.size = int(self.offsets[-1])
         self.dtype = dtype
+        self._spans = [
+            (int(a), int(b)) for a, b in zip(self.offsets[:-1], self.offsets[1:], strict=True)
+        ]
 
     def pack(self, tree) -> np.ndarray:
-        leaves = jax.tree.leaves(tree)
-        return np.concatenate([np.ravel(np.asarray(leaf, self.dtype)) for leaf in leaves])
+        # each leaf written into its span of one fresh vector: at 500 Hz the per-leaf
+        # conversions and the concatenate were a fifth of `Controller.step`
+        out = np.empty(self.size, self.dtype)
+        for leaf, (a, b) in zip(jax.tree.leaves(tree), self._spans, strict=True):
+            out[a:b] = np.ravel(leaf)
+        return out
 
     def pack_traced(self, tree) -> jax.Array:
         leaves = jax.tree.leaves(tree)
