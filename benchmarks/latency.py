@@ -4,7 +4,9 @@ step, and the NumPy/OSQP baseline of benchmarks/rollout.py.
 Each candidate replays the same recorded observation log (a closed loop of the live
 step on a perfect-tracking plant, an obstacle beside the path, a varying push) in a
 loop, one step at a time, as a 500 Hz controller would, and the time of every call is
-recorded after a warm-up; median and p99 are reported. The artifact's time includes
+recorded after a warm-up, the candidates interleaved in rounds (so that the machine's
+drift within the run falls on all of them); median and p99 are reported, and the
+ratios round by round with their spread. The artifact's time includes
 packing the input vector and bringing the output vector back to the host (the state
 stays on the device); the live step's (`jaxwbc.Controller`, the same packed step
 compiled in-process), its packing of the numpy `Observation` and reading the command;
@@ -14,7 +16,7 @@ The process runs as `jaxwbc run` does: the in-line flags (`runtime.IN_LINE_FLAGS
 synchronous dispatch; `--no-in-line` leaves both out, as the package did before the step
 was one in-line loop (run both, one after the other, for their ratio).
 
-Run: python benchmarks/latency.py [--calls 100000] [--warmup 2000] [--no-in-line]
+Run: python benchmarks/latency.py [--calls 100000] [--warmup 2000] [--rounds 12] [--no-in-line]
 """
 
 from __future__ import annotations
@@ -68,28 +70,34 @@ def record_log(params, robot):
     return observations
 
 
-def measure(call, calls: int, warmup: int) -> np.ndarray:
-    for k in range(warmup):
-        call(k)
-    times = np.empty(calls)
-    for k in range(calls):
-        start = time.perf_counter()
-        call(k)
-        times[k] = time.perf_counter() - start
-    return times * 1e6
+def measure_interleaved(candidates, calls: int, warmup: int, rounds: int) -> list[np.ndarray]:
+    """Each candidate's call times (us), taken in `rounds` interleaved blocks (candidate
+    1's block, 2's, ..., then again), so that a drift of the machine's speed within the
+    run falls on every candidate alike. `candidates`: (call, calls per round) pairs."""
+    for call, _ in candidates:
+        for k in range(warmup):
+            call(k)
+    times = [[] for _ in candidates]
+    for r in range(rounds):
+        for (call, per_round), out in zip(candidates, times, strict=True):
+            for k in range(r * per_round, (r + 1) * per_round):
+                start = time.perf_counter()
+                call(k)
+                out.append(time.perf_counter() - start)
+    return [np.asarray(t) * 1e6 for t in times]
 
 
 def main() -> None:
     parser = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     parser.add_argument("--calls", type=int, default=100_000)
     parser.add_argument("--warmup", type=int, default=2_000)
+    parser.add_argument("--rounds", type=int, default=12, help="interleaved rounds")
     parser.add_argument("--no-in-line", action="store_true",
                         help="no in-line flags, asynchronous dispatch (as before)")  # fmt: skip
     args = parser.parse_args()
 
     params, robot = jaxwbc.Params.default(), jaxwbc.Robot.mir100_ur10e()
     log = record_log(params, robot)
-    rows = []
 
     with tempfile.TemporaryDirectory() as folder:
         path = export.export_to_file(
@@ -103,8 +111,6 @@ def main() -> None:
         carry["state"], output = loaded(inputs[k % LOG_STEPS], carry["state"])
         return np.asarray(output)
 
-    rows.append(("exported artifact, float64", measure(artifact_step, args.calls, args.warmup)))
-
     controller = jaxwbc.Controller(params, robot, dt=DT)
     controller.init(log[0])
 
@@ -113,10 +119,6 @@ def main() -> None:
         # than the step: ~140 us each, measured)
         command = controller.step(log[k % LOG_STEPS])
         return np.asarray(command.wheel_speeds), np.asarray(command.joint_speeds)
-
-    rows.append(
-        ("live jitted step (jaxwbc.Controller)", measure(live_step, args.calls, args.warmup))
-    )
 
     numpy_params, flags, numpy_robot = numpy_inputs(params, robot)
     baseline = NumpyController(
@@ -131,18 +133,32 @@ def main() -> None:
         )  # fmt: skip
 
     baseline_calls = min(args.calls, 20_000)  # OSQP from Python: slow enough to need fewer
-    rows.append(("NumPy + OSQP baseline", measure(baseline_step, baseline_calls, 200)))
+    rounds = args.rounds
+    names = ["exported artifact, float64", "live jitted step (jaxwbc.Controller)",
+             "NumPy + OSQP baseline"]  # fmt: skip
+    candidates = [(artifact_step, args.calls // rounds), (live_step, args.calls // rounds),
+                  (baseline_step, baseline_calls // rounds)]  # fmt: skip
+    times = measure_interleaved(candidates, args.calls, args.warmup, rounds)
+    rows = list(zip(names, times, strict=True))
 
     reference = np.median(rows[-1][1])
     setting = "in-line flags, synchronous dispatch" if IN_LINE else "no in-line flags"
-    print(f"{args.calls} calls after {args.warmup} warm-up calls (baseline: {baseline_calls}); "
-          f"{setting}\n")  # fmt: skip
+    print(f"{args.calls} calls after {args.warmup} warm-up calls (baseline: {baseline_calls}), "
+          f"in {rounds} interleaved rounds; {setting}\n")  # fmt: skip
     print("| step | median (us) | p99 (us) | baseline median / this |")
     print("|---|---:|---:|---:|")
-    for name, times in rows:
-        median = np.median(times)
-        print(f"| {name} | {median:.0f} | {np.percentile(times, 99):.0f} | "
+    for name, sample in rows:
+        median = np.median(sample)
+        print(f"| {name} | {median:.0f} | {np.percentile(sample, 99):.0f} | "
               f"{reference / median:.2f} |")  # fmt: skip
+    # the ratios round by round: their spread is the run's own noise
+    per_round = [np.median(np.split(t, rounds), axis=1) for t in times]
+    for label, ratio in (("jaxwbc.Controller / artifact", per_round[1] / per_round[0]),
+                         ("baseline / artifact", per_round[2] / per_round[0])):  # fmt: skip
+        print(
+            f"{label}, per round: median {np.median(ratio):.2f} "
+            f"(min {ratio.min():.2f}, max {ratio.max():.2f})"
+        )
 
 
 if __name__ == "__main__":
