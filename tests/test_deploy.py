@@ -20,11 +20,11 @@ import numpy as np
 import pytest
 
 import jaxwbc
-from jaxwbc import export
+from jaxwbc import export, mcap_log
 from jaxwbc.control import oscillation
 from jaxwbc.deploy import command as deploy_command
 from jaxwbc.deploy import faults as faults_lib
-from jaxwbc.deploy import mcap_log, mir, speed_profile, ur
+from jaxwbc.deploy import mir, speed_profile, ur
 from jaxwbc.deploy import watchdog as watchdog_lib
 from jaxwbc.deploy.backend import ArtifactBackend, LiveBackend
 from jaxwbc.deploy.interface import Command, Reading

@@ -12,7 +12,8 @@ import time
 import numpy as np
 import pytest
 
-from jaxwbc.deploy import log_process, mcap_log
+from jaxwbc import mcap_log
+from jaxwbc.deploy import log_process
 
 
 def _messages(n: int):

@@ -8,7 +8,8 @@
 - `speed_profile`: the speed limits of a run (`collaborative` by default).
 - `backend`: the controller a loop runs (an exported artifact, or the live `jaxwbc.step`).
 - `loop`: `RealTimeLoop`, `jaxwbc run`'s perf_counter-scheduled loop.
-- `mcap_log`: every step streamed to MCAP (JSON messages), crash-safe by chunks.
+- `log_process`: the run's log (`jaxwbc.mcap_log`, shared with `jaxwbc simulate --mcap`)
+  written by a process of its own, fed through a shared-memory ring.
 - `replay`: a logged run re-run through a controller (`jaxwbc replay`).
 - `ur`, `mir`: the hardware adapters (UR10e through ur_rtde, the MiR base through a
   velocity callback), imported only when used; `hardware` joins them into one robot.

@@ -225,7 +225,7 @@ def _serve(path, metadata, exclusive, memory_name, capacity, pipe) -> None:
     loop's process is gone."""
     import os
 
-    from jaxwbc.deploy.mcap_log import McapLog
+    from jaxwbc.mcap_log import McapLog
 
     # the log may fall seconds behind (the ring's capacity), the loop not one period:
     # where they share a core, the scheduler gives it to the loop

@@ -18,11 +18,11 @@ from pathlib import Path
 
 import numpy as np
 
-from jaxwbc import params_file
+from jaxwbc import mcap_log, params_file
 from jaxwbc.control import controller as ctl
 from jaxwbc.control.robot import Robot
 from jaxwbc.deploy import backend as backend_lib
-from jaxwbc.deploy import mcap_log, speed_profile
+from jaxwbc.deploy import speed_profile
 from jaxwbc.errors import ArtifactError, ConfigError, FileError
 
 

@@ -137,7 +137,7 @@ def run(args: argparse.Namespace) -> int:
     }
     files.atomic_write(out / "metrics.json", json.dumps(summary, indent=2, default=_json_number))
     if args.mcap:
-        from jaxwbc.deploy.mcap_log import write_simulation
+        from jaxwbc.mcap_log import write_simulation
 
         for i, label in enumerate(LABELS):
             one = {name: np.asarray(value[i]) for name, value in log._asdict().items()}
