@@ -70,7 +70,7 @@ def record_log(params, robot):
     return observations
 
 
-def measure_interleaved(candidates, calls: int, warmup: int, rounds: int) -> list[np.ndarray]:
+def measure_interleaved(candidates, warmup: int, rounds: int) -> list[np.ndarray]:
     """Each candidate's call times (us), taken in `rounds` interleaved blocks (candidate
     1's block, 2's, ..., then again), so that a drift of the machine's speed within the
     run falls on every candidate alike. `candidates`: (call, calls per round) pairs."""
@@ -138,7 +138,7 @@ def main() -> None:
              "NumPy + OSQP baseline"]  # fmt: skip
     candidates = [(artifact_step, args.calls // rounds), (live_step, args.calls // rounds),
                   (baseline_step, baseline_calls // rounds)]  # fmt: skip
-    times = measure_interleaved(candidates, args.calls, args.warmup, rounds)
+    times = measure_interleaved(candidates, args.warmup, rounds)
     rows = list(zip(names, times, strict=True))
 
     reference = np.median(rows[-1][1])

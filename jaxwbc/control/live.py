@@ -80,8 +80,8 @@ class _Packing:
         ]
 
     def pack(self, tree) -> np.ndarray:
-        # each leaf written into its span of one fresh vector: at 500 Hz the per-leaf
-        # conversions and the concatenate were a fifth of `Controller.step`
+        # each leaf written into its span of one fresh vector: the per-leaf conversions
+        # and the concatenate were a fifth of `Controller.step` under cProfile
         out = np.empty(self.size, self.dtype)
         for leaf, (a, b) in zip(jax.tree.leaves(tree), self._spans, strict=True):
             out[a:b] = np.ravel(leaf)

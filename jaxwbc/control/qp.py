@@ -711,12 +711,13 @@ def backend_in_effect(backend: str | None = None) -> str:
     the environment's `JAXWBC_QP_BACKEND` (auto, jax or native; auto if unset). Auto is
     native where the library is built and jax computes on the CPU, else jax, with a
     one-line note where the library is missing."""
-    if backend is None:
+    if backend is not None:
+        _check_backend("backend", backend, ("auto", *BACKENDS))
+    else:  # `using_backend` checked its own value
         backend = _scoped_backend.get()
     if backend is None:
         backend = os.environ.get(_BACKEND_ENV, "auto")
         _check_backend(_BACKEND_ENV, backend, ("auto", *BACKENDS))
-    _check_backend("backend", backend, ("auto", *BACKENDS))
     if backend == "auto":
         if jax.default_backend() != "cpu":
             return "jax"

@@ -67,15 +67,15 @@ struct State {
 // Scratch vectors of one instance, sized once per call.
 template <typename T>
 struct Work {
-  std::vector<T> inv_norm, w, v_lo, v_hi, c_p, n_p, Nn, ru_g, tmp, ct_r, d, ru, ratios, v, m_c, c_hat;
+  std::vector<T> inv_norm, w, v_lo, v_hi, c_p, n_p, Nn, ru_g, tmp, ct_r, d, ru, v, c_hat;
   std::vector<T> b, b_s, res, cand, res_c, zt, fr;
   std::vector<int32_t> srow_old;
   Work(int m, int n, int nb, int K) {
     int R = m + nb, E = K + nb;
     for (auto* a : {&inv_norm, &w, &v_lo, &v_hi}) a->resize(R);
     for (auto* a : {&c_p, &n_p, &tmp, &ct_r, &d, &c_hat, &zt, &fr}) a->resize(n);
-    for (auto* a : {&Nn, &ru_g, &v, &m_c, &b_s, &res, &cand, &res_c}) a->resize(K);
-    for (auto* a : {&ru, &ratios}) a->resize(E);
+    for (auto* a : {&Nn, &ru_g, &v, &b_s, &res, &cand, &res_c}) a->resize(K);
+    ru.resize(E);
     b.resize(R);
     srow_old.resize(K);
   }
