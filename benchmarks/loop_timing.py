@@ -40,6 +40,7 @@ from jaxwbc import export  # noqa: E402
 from jaxwbc.deploy.backend import ArtifactBackend  # noqa: E402
 from jaxwbc.deploy.log_process import LogProcess  # noqa: E402
 from jaxwbc.deploy.loop import RealTimeLoop  # noqa: E402
+from jaxwbc.deploy.realtime import ROBOT_PRIORITY  # noqa: E402
 from jaxwbc.deploy.sim_process import SimRobotProcess  # noqa: E402
 from jaxwbc.deploy.watchdog import WatchdogConfig  # noqa: E402
 
@@ -74,7 +75,8 @@ class StillRobot:
 
 def measure(artifact: Path, rate: float, steps: int, pin: int | None, folder: Path,
             robot_kind: str, realtime: bool = False) -> dict:  # fmt: skip
-    robot = SimRobotProcess("shuttle")
+    # as `jaxwbc run --realtime --robot sim`: the physics thread one priority below the loop
+    robot = SimRobotProcess("shuttle", priority=ROBOT_PRIORITY if realtime else None)
     if robot_kind == "still":
         robot.start()
         first = robot.read()

@@ -5,21 +5,29 @@ Reading: a missing file, an unreadable one, or text that is not valid TOML / JSO
 `FileNotFoundError` or `JSONDecodeError`.
 
 Writing: every file the package writes goes through `atomic_write` (or `atomic_savez`):
-the bytes go to `NAME.partial`, are flushed and fsync'ed, and the partial file is renamed
+the bytes go to a partial file of the writer's own beside the target
+(`.NAME.XXXXXXXX.partial`), are flushed and fsync'ed, and the partial file is renamed
 over the target. A reader (or a resumed run after a crash or `kill -9`) sees the old
 file or the whole new one, never half of one; the fsync orders the data before the
-rename, so a power loss cannot leave a renamed but empty file either.
+rename, so a power loss cannot leave a renamed but empty file either. Two processes
+writing the same file (two sweep drivers on one directory) each rename a whole file of
+their own: the last one wins, and neither fails.
 """
 
 from __future__ import annotations
 
+import contextlib
 import io
 import json
 import os
+import tempfile
 import tomllib
 from pathlib import Path
 
 from jaxwbc.errors import FileError
+
+_UMASK = os.umask(0)  # read once (setting it is the only way to read it), then restored
+os.umask(_UMASK)
 
 
 def read_bytes(path: str | Path, what: str = "file") -> bytes:
@@ -75,14 +83,22 @@ def atomic_write(path: str | Path, data: bytes | str) -> Path:
     path = Path(path)
     if isinstance(data, str):
         data = data.encode()
-    partial = path.with_name(path.name + ".partial")
+    partial = None
     try:
-        with open(partial, "wb") as f:
+        # a name of its own: with one shared name, a second writer's open truncates the
+        # file the first is writing, and the first one's rename takes it from the second
+        descriptor, partial = tempfile.mkstemp(prefix=f".{path.name}.", suffix=".partial",
+                                               dir=path.parent)  # fmt: skip
+        with os.fdopen(descriptor, "wb") as f:
             f.write(data)
             f.flush()
             os.fsync(f.fileno())
+        os.chmod(partial, 0o666 & ~_UMASK)  # mkstemp makes it 0600; open() would not
         os.replace(partial, path)
     except OSError as error:
+        if partial is not None:
+            with contextlib.suppress(OSError):
+                os.unlink(partial)
         raise FileError(path, f"cannot write: {error.strerror}") from None
     return path
 

@@ -24,7 +24,7 @@ from jaxwbc import export, mcap_log
 from jaxwbc.control import oscillation
 from jaxwbc.deploy import command as deploy_command
 from jaxwbc.deploy import faults as faults_lib
-from jaxwbc.deploy import mir, speed_profile, ur
+from jaxwbc.deploy import mir, realtime, speed_profile, ur
 from jaxwbc.deploy import watchdog as watchdog_lib
 from jaxwbc.deploy.backend import ArtifactBackend, LiveBackend
 from jaxwbc.deploy.interface import Command, Reading
@@ -342,6 +342,14 @@ def test_safe_stop_ramps_linearly_to_zero_in_the_closed_form_time():
     assert stop.ramp_time == 0.5  # the bound on the ramp's time wins over the deceleration
 
 
+def test_every_rule_of_the_watchdog_has_its_trip_tested():
+    """`watchdog.RULES` is the list the docs give; each rule is armed by a fault test
+    (`ARMED`) or by the deadline and controller-fault test, so a rule added without a
+    test fails here."""
+    assert set(ARMED) | {"deadline", "controller-fault"} == set(watchdog_lib.RULES)
+    assert len(watchdog_lib.RULES) == len(set(watchdog_lib.RULES))
+
+
 def test_watchdog_config_errors_name_the_field():
     with pytest.raises(jaxwbc.ConfigError, match=r"watchdog.force_limt=1: unknown key"):
         watchdog_lib.WatchdogConfig.from_dict({"force_limt": 1})
@@ -510,9 +518,10 @@ def test_mir_base_holds_the_last_pose_with_its_age():
 def test_realtime_mode_takes_fifo_and_locked_memory_or_says_why_not(
     live, tmp_path, monkeypatch, permitted
 ):
-    """--realtime: during the run the loop's thread is SCHED_FIFO (where this user may;
-    else, forced here by refusing it, a one-line warning event naming the cause and the
-    normal mode), and after it the thread's scheduling is what it was."""
+    """--realtime: during the run the loop's thread is SCHED_FIFO, and so is the simulated
+    robot's physics thread, one priority below (where this user may; else, forced here by
+    refusing it, a one-line warning event for each naming the cause, and the normal
+    mode), and after it the loop's thread's scheduling is what it was."""
     import errno
     import os
 
@@ -524,15 +533,19 @@ def test_realtime_mode_takes_fifo_and_locked_memory_or_says_why_not(
             raise PermissionError(errno.EPERM, os.strerror(errno.EPERM))
 
         monkeypatch.setattr(os, "sched_setscheduler", refuse)
-    seen = []
+    seen, physics = [], []
 
     class Watched(SimRobot):
         def read(self):
             seen.append(os.sched_getscheduler(threading.get_native_id()))
             return super().read()
 
+    robot = Watched("shuttle", priority=realtime.ROBOT_PRIORITY)
+    robot.on_tick = lambda: physics.append(
+        (os.sched_getscheduler(0), os.sched_getparam(0).sched_priority)  # 0: this thread
+    )
     path = tmp_path / "run.mcap"
-    loop = RealTimeLoop(Watched("shuttle"), live, rate=RATE, watchdog=RELAXED, realtime=True,
+    loop = RealTimeLoop(robot, live, rate=RATE, watchdog=RELAXED, realtime=True,
                         log=mcap_log.McapLog(path, {}))  # fmt: skip
     loop.run(0.3)
     events = [m for _, m in mcap_log.read(path)[1]["/jaxwbc/event"]]
@@ -546,6 +559,13 @@ def test_realtime_mode_takes_fifo_and_locked_memory_or_says_why_not(
     else:
         assert seen[-1] == before and "scheduler off" in start["detail"]
         assert any(w.startswith("--realtime: scheduler: SCHED_FIFO 80 refused (") for w in warnings)
+    if robot.priority_state == "on":
+        assert physics[-1] == (os.SCHED_FIFO, realtime.LOOP_PRIORITY - 1)
+        assert not any(w.startswith("--realtime: robot's scheduler") for w in warnings)
+    else:
+        assert physics[-1][0] != os.SCHED_FIFO
+        assert any(w.startswith("--realtime: robot's scheduler: SCHED_FIFO 79 refused (")
+                   for w in warnings)  # fmt: skip
     assert os.sched_getscheduler(thread) == before  # undone when the run ends
 
 

@@ -156,6 +156,38 @@ def test_kill_9_then_resume_from_the_command_line(uninterrupted, tmp_path):
         np.testing.assert_allclose(got[name], want[name], rtol=1e-9, atol=1e-12, err_msg=name)
 
 
+def test_writers_of_one_file_each_rename_a_whole_file_of_their_own(tmp_path):
+    """Two sweep drivers on one directory both write results.csv: concurrent
+    `atomic_write`s of one path all succeed, the file is always one writer's whole
+    content, and no partial file is left (with one shared partial name, a writer's
+    rename fails or takes another's half-written bytes)."""
+    import threading
+
+    from jaxwbc import files
+
+    path = tmp_path / "results.csv"
+    contents = [bytes([65 + i]) * 300_000 for i in range(4)]
+    errors, seen = [], set()
+
+    def write(content):
+        for _ in range(25):
+            try:
+                files.atomic_write(path, content)
+                seen.add(path.read_bytes())
+            except Exception as error:  # every failure is the finding
+                errors.append(error)
+
+    writers = [threading.Thread(target=write, args=(c,)) for c in contents]
+    for writer in writers:
+        writer.start()
+    for writer in writers:
+        writer.join()
+    assert errors == []
+    assert seen <= set(contents) and path.read_bytes() in contents
+    assert [p.name for p in tmp_path.iterdir()] == ["results.csv"]
+    assert oct(path.stat().st_mode & 0o777) == oct(0o666 & ~files._UMASK)
+
+
 def test_a_2d_grid_sweep_writes_a_heat_map(tmp_path):
     spec = spec_lib.loads(
         'scenario = "straight"\nduration = 0.2\ndesign = "grid"\nchunk = 4\n'

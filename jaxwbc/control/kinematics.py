@@ -90,16 +90,6 @@ def _jacobian_from_frames(frames: jax.Array, p: jax.Array) -> jax.Array:
     return jnp.concatenate([linear.T, axes.T], axis=0)
 
 
-def arm_jacobian(robot: Robot, q_arm: jax.Array, p_flange_point: jax.Array) -> jax.Array:
-    """(6, 6) geometric arm Jacobian, in the arm base frame, of a point on the flange.
-
-    Rows: linear velocity of the point, then angular velocity of the flange.
-    """
-    frames = arm_frames(robot, q_arm)
-    flange = frames[-1]
-    return _jacobian_from_frames(frames, mm(flange[:3, :3], p_flange_point) + flange[:3, 3])
-
-
 def _tool_in_arm(robot: Robot, flange: jax.Array) -> tuple[jax.Array, jax.Array]:
     rotation = flange[:3, :3]
     return mm(rotation, robot.p_flange_tool) + flange[:3, 3], mm(rotation, robot.R_flange_tool)

@@ -10,6 +10,7 @@ from __future__ import annotations
 
 import hashlib
 from pathlib import Path
+from typing import Protocol
 
 import jax
 import numpy as np
@@ -19,6 +20,22 @@ from jaxwbc.control import controller as ctl
 from jaxwbc.control.live import Controller
 from jaxwbc.control.robot import Robot
 from jaxwbc.deploy.interface import Command
+
+
+class Backend(Protocol):
+    """What `RealTimeLoop` drives: `ArtifactBackend`, `LiveBackend`, or a user's own."""
+
+    params: ctl.Params  # the gains it runs with (the speed guard reads their box)
+
+    def describe(self) -> dict:
+        """What it is, for the run's log (`replay` rebuilds it from this)."""
+        ...
+
+    def step(self, obs: ctl.Observation, dt: float, reset: bool) -> tuple[Command, dict]:
+        """One control step: the command and the step's info (numpy); `reset` restarts
+        the controller from rest on `obs`. "fault" and "oscillation_index" in the info
+        feed the watchdog, "point_speeds" (tool, far end) the speed guard, where given."""
+        ...
 
 
 def observation(reading, time: float) -> ctl.Observation:
@@ -47,6 +64,7 @@ class ArtifactBackend:
         # committed to the device from the start: an uncommitted state on the first call and
         # the committed output after it would be two jit cache entries (a second compile)
         self._state = jax.device_put(self.loaded.zero_state(), jax.devices()[0])
+        self._input = np.zeros(self.loaded.layouts["input"]["size"], self.loaded.dtype)
 
     def set_params(self, params: ctl.Params) -> None:
         """New parameters for a tunable artifact (its own inputs, no recompile)."""
@@ -59,12 +77,14 @@ class ArtifactBackend:
                 "params": params_file.to_json(self.params)}  # fmt: skip
 
     def step(self, obs: ctl.Observation, dt: float, reset: bool):
-        vector = self.loaded.pack_input(obs, dt, reset)
+        # the input vector is reused: the call has finished with it once its output is
+        # read below (np.asarray waits for it)
+        vector = self.loaded.pack_input(obs, dt, reset, out=self._input)
         self._state, output = self.loaded(vector, self._state, self._params)
         named = self.loaded.unpack_output(output)
         command = Command(
-            np.asarray(named.pop("command.wheel_speeds"), np.float64),
-            np.asarray(named.pop("command.joint_speeds"), np.float64),
+            named.pop("command.wheel_speeds").astype(np.float64, copy=False),
+            named.pop("command.joint_speeds").astype(np.float64, copy=False),
         )
         # an artifact exported before the guard's speeds were in the call has none
         return command, {k.removeprefix("info.").removeprefix("guard."): v

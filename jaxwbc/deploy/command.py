@@ -92,10 +92,12 @@ def _robot(args, injected):
     from jaxwbc.errors import ConfigError
 
     if args.robot == "sim":  # in its own process: its physics never takes the loop's core
+        from jaxwbc.deploy.realtime import ROBOT_PRIORITY
         from jaxwbc.deploy.sim_process import SimRobotProcess
 
         return SimRobotProcess(args.scenario, latency=args.latency, jitter=args.jitter,
-                               faults=injected, seed=args.seed)  # fmt: skip
+                               faults=injected, seed=args.seed,
+                               priority=ROBOT_PRIORITY if args.realtime else None)  # fmt: skip
     module_name, _, function = args.robot.partition(":")
     import importlib
 

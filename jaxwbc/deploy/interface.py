@@ -14,7 +14,7 @@ import numpy as np
 
 from jaxwbc.control.robot import N_JOINTS, N_WHEELS
 
-SENSORS = ("wrench", "base", "joints")
+SENSORS = ("wrench", "joints", "base")  # each with its own age bound (`<sensor>_max_age`)
 
 
 class CommunicationError(RuntimeError):

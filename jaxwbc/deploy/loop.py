@@ -5,11 +5,9 @@ sleeps until `SPIN` before it, then spins to it, as ur_rtde's `waitPeriod` does.
 cycle that starts more than a whole period late skips to the next due time (each
 skipped period counts as a miss). With `pin` the loop's thread is pinned to that core
 (`os.sched_setaffinity` on its thread id). With `realtime`, after the compile, the loop's
-thread takes SCHED_FIFO priority `REALTIME_PRIORITY` and the process's memory is locked
-as it is touched (`mlockall(MCL_CURRENT | MCL_FUTURE | MCL_ONFAULT)`: no page fault
-waits for the disk, and memory reserved but never used is not locked); where the user
-may not (no CAP_SYS_NICE or rtprio limit, a memlock limit), a one-line `warning` event
-says which and the loop runs in the normal mode. Both are undone when the run ends.
+thread takes SCHED_FIFO priority and the process's memory is locked (`deploy.realtime`);
+where the user may not, a one-line `warning` event says which and the loop runs in the
+normal mode. Both are undone when the run ends.
 
 One cycle:
 
@@ -18,7 +16,7 @@ One cycle:
     running: command = speed_profile.guard(controller.step(obs, dt, reset))
     ramping / latched: command = SafeStop's ramp, then zeros
     robot.send(command)
-    log observation, command, info, timing, events
+    log the cycle's `CycleRecord` (observation, command, info, timing) and events
 
 `dt` given to the controller is the nominal period, not the measured one: the
 controller's discretisation is fixed, and timing trouble is the deadline rule's job. A
@@ -30,8 +28,6 @@ ramp starts from the last command that was sent.
 from __future__ import annotations
 
 import collections
-import ctypes
-import ctypes.util
 import dataclasses
 import gc
 import math
@@ -43,9 +39,10 @@ import time
 import numpy as np
 
 from jaxwbc.deploy import backend as backend_lib
+from jaxwbc.deploy import realtime as realtime_lib
 from jaxwbc.deploy import speed_profile as profile_lib
 from jaxwbc.deploy import watchdog as watchdog_lib
-from jaxwbc.deploy.interface import Command, CommunicationError, RobotInterface
+from jaxwbc.deploy.interface import SENSORS, Command, CommunicationError, Reading, RobotInterface
 from jaxwbc.errors import ConfigError
 
 
@@ -68,8 +65,6 @@ AGE_MARGIN = 3.0  # default sensor-age bound / the oldest sample of the warm-up
 STEP_SHARE = 0.5  # of the period: a step slower than this (median) cannot hold the rate:
 #   the read, the guard, the send and the scheduler's jitter need the rest (measured on
 #   two cores: a 0.5-0.7 ms step held 500 Hz with 0.3-2% of the periods missed)
-REALTIME_PRIORITY = 80  # SCHED_FIFO, as ros2_control's controller manager (below the
-#   kernel's interrupt threads at 50-99 only in name: a PREEMPT_RT kernel's are at 50)
 SPIN = 3e-4  # s: the loop sleeps until this long before a cycle is due, then spins: a
 #   sleep here overshoots by 0.1-1.8 ms (measured, p50-p99); the simulated robot runs in
 #   its own process, so the spin takes nothing from it
@@ -94,6 +89,27 @@ class RunSummary:
     )
 
 
+@dataclasses.dataclass(slots=True)
+class CycleRecord:
+    """What one cycle read, ran and sent, and when (perf_counter s): the log's four
+    messages of the cycle are written from it."""
+
+    step: int
+    due: float
+    reading: Reading | None  # None where the read failed
+    command: Command  # as sent
+    controller_command: Command | None  # the controller's (or the held) command, if any
+    info: dict  # the step's info where the controller ran
+    ran: bool
+    reset: bool
+    limited: bool  # scaled by the speed guard
+    wake: float
+    read: float
+    controlled: float
+    sent: float
+    missed: bool
+
+
 class RealTimeLoop:
     """Runs `backend` against `robot` at `rate` Hz (see the module docstring).
 
@@ -104,7 +120,7 @@ class RealTimeLoop:
     def __init__(
         self,
         robot: RobotInterface,
-        backend,
+        backend: backend_lib.Backend,
         *,
         rate: float = 500.0,
         watchdog: watchdog_lib.WatchdogConfig | None = None,
@@ -167,7 +183,9 @@ class RealTimeLoop:
             self.robot.start()
             compiled = self._warm_up()  # s, reported in the start event
             if self.realtime:
-                undo = _enter_realtime(self.realtime_state)
+                undo = realtime_lib.enter(self.realtime_state)
+                if getattr(self.robot, "priority", None) is not None:  # the simulated robot's
+                    self.realtime_state["robot's scheduler"] = self.robot.priority_state
             self.on_start()
             self._loop(duration, compiled)
         finally:
@@ -259,7 +277,7 @@ class RealTimeLoop:
         # now is then never scanned again (shorter collector pauses during the run)
         gc.collect()
         gc.freeze()
-        ages = {sensor: 0.0 for sensor in ("wrench", "joints", "base")}
+        ages = dict.fromkeys(SENSORS, 0.0)
         waited, fresh_since = time.perf_counter(), None
         while True:
             reading = self._read_within(1.0)
@@ -372,8 +390,8 @@ class RealTimeLoop:
         self.summary.work.append(t_sent - wake)
         self.summary.lateness.append(wake - due)
         if self.log is not None:
-            self._log(k, due, reading, command, controller_command, info, ran, reset, limited,
-                      (wake, t_read, t_control, t_sent), missed)  # fmt: skip
+            self._log(CycleRecord(k, due, reading, command, controller_command, info, ran, reset,
+                                  limited, wake, t_read, t_control, t_sent, missed))  # fmt: skip
         return missed
 
     def _trip(self, now: float, trips) -> None:
@@ -439,67 +457,34 @@ class RealTimeLoop:
                            {"kind": kind, "rule": rule, "detail": detail,
                             "time": stamp - self._t0})  # fmt: skip
 
-    def _log(self, k, due, reading, command, controller_command, info, ran, reset, limited,
-             stamps, missed) -> None:  # fmt: skip
-        wake, t_read, t_control, t_sent = stamps
-        t = self._time_ns(due)
+    def _log(self, r: CycleRecord) -> None:
+        t = self._time_ns(r.due)
+        reading = r.reading
         if reading is not None:
             self.log.write("/jaxwbc/observation", t, {
-                "step": k, "time": t_read - self._t0, "dt": self.period, "reset": reset,
+                "step": r.step, "time": r.read - self._t0, "dt": self.period, "reset": r.reset,
                 "wrench": reading.wrench, "base_pose": reading.base_pose, "q_arm": reading.q_arm,
                 "obstacles": reading.obstacles,
                 "obstacle_velocities": reading.obstacle_velocities,
                 "obstacle_mask": reading.obstacle_mask,
-                "ages": {s: t_read - v for s, v in reading.stamps.items()}
-                | {"command": t_read - reading.command_stamp},
+                "ages": {s: r.read - v for s, v in reading.stamps.items()}
+                | {"command": r.read - reading.command_stamp},
             })  # fmt: skip
         self.log.write("/jaxwbc/command", t, {
-            "step": k, "wheel_speeds": command.wheel_speeds, "joint_speeds": command.joint_speeds,
+            "step": r.step, "wheel_speeds": r.command.wheel_speeds,
+            "joint_speeds": r.command.joint_speeds,
         })  # fmt: skip
-        message = {"step": k, "mode": self.safe_stop.mode, "ran": ran, "reset": reset,
-                   "speed_limited": limited}  # fmt: skip
-        if controller_command is not None:
+        message = {"step": r.step, "mode": self.safe_stop.mode, "ran": r.ran, "reset": r.reset,
+                   "speed_limited": r.limited}  # fmt: skip
+        if r.controller_command is not None:
             message["controller_command"] = {
-                "wheel_speeds": controller_command.wheel_speeds,
-                "joint_speeds": controller_command.joint_speeds,
+                "wheel_speeds": r.controller_command.wheel_speeds,
+                "joint_speeds": r.controller_command.joint_speeds,
             }
-            message |= {k_: np.asarray(v) for k_, v in info.items()}
+            message |= {k_: np.asarray(v) for k_, v in r.info.items()}
         self.log.write("/jaxwbc/info", t, message)
         self.log.write("/jaxwbc/timing", t, {
-            "step": k, "lateness": wake - due, "read": t_read - wake, "control": t_control - t_read,
-            "send": t_sent - t_control, "work": t_sent - wake, "missed": missed,
+            "step": r.step, "lateness": r.wake - r.due, "read": r.read - r.wake,
+            "control": r.controlled - r.read, "send": r.sent - r.controlled,
+            "work": r.sent - r.wake, "missed": r.missed,
         })  # fmt: skip
-
-
-_MCL_CURRENT, _MCL_FUTURE, _MCL_ONFAULT = 1, 2, 4  # <sys/mman.h>
-
-
-def _enter_realtime(state: dict):
-    """SCHED_FIFO for the calling thread and locked memory, each where permitted; `state`
-    gets {"scheduler": "on" | why not, "memory": "on" | why not}. Returns the undo."""
-    undo = []
-    thread = threading.get_native_id()
-    try:
-        before = os.sched_getscheduler(thread), os.sched_getparam(thread)
-        os.sched_setscheduler(thread, os.SCHED_FIFO, os.sched_param(REALTIME_PRIORITY))
-        state["scheduler"] = "on"
-        undo.append(lambda: os.sched_setscheduler(thread, before[0], before[1]))
-    except OSError as error:
-        state["scheduler"] = (f"SCHED_FIFO {REALTIME_PRIORITY} refused ({error.strerror}): "
-                              "needs CAP_SYS_NICE or an rtprio limit (ulimit -r)")  # fmt: skip
-    libc = ctypes.CDLL(ctypes.util.find_library("c"), use_errno=True)
-    if libc.mlockall(_MCL_CURRENT | _MCL_FUTURE | _MCL_ONFAULT) == 0:
-        state["memory"] = "on"
-        undo.append(libc.munlockall)
-    else:
-        state["memory"] = (f"mlockall refused ({os.strerror(ctypes.get_errno())}): needs "
-                           "CAP_IPC_LOCK or a memlock limit (ulimit -l)")  # fmt: skip
-
-    def leave():
-        for action in reversed(undo):
-            try:
-                action()
-            except OSError:
-                pass
-
-    return leave

@@ -87,6 +87,8 @@ class SimRobotProcess:
         self._process.start()
         self._events_seen = 0
         self._command_lock = threading.Lock()
+        self.priority = options.get("priority")
+        self.priority_state = "off"  # the physics thread's SCHED_FIFO: "on", or why not
 
     @property
     def origin(self) -> float:
@@ -103,7 +105,7 @@ class SimRobotProcess:
         return value
 
     def start(self) -> None:
-        self._ask("start", timeout=120.0)
+        self.priority_state = self._ask("start", timeout=120.0)
 
     def read(self) -> Reading:
         values = _read(self._block, _R_SEQ, slice(0, _R_EVENTS + 1))
@@ -201,7 +203,7 @@ def _serve(scenario: str, options: dict, memory_name: str, pipe) -> None:
                     robot.start()
                     while block[_R_SEQ] == 0:  # the first reading is published
                         time.sleep(robot.timestep)
-                    pipe.send(("ok", None))
+                    pipe.send(("ok", robot.priority_state))
                 elif request == "stop":
                     robot.stop()
                     pipe.send(("ok", None))

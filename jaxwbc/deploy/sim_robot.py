@@ -35,6 +35,7 @@ import numpy as np
 
 from jaxwbc.control.robot import N_JOINTS, Robot
 from jaxwbc.deploy import faults as faults_lib
+from jaxwbc.deploy import realtime
 from jaxwbc.deploy.interface import Command, CommunicationError, Reading
 from jaxwbc.errors import ConfigError
 
@@ -107,6 +108,7 @@ class SimRobot:
         faults: tuple = (),
         seed: int | None = None,
         command_timeout: float = 0.1,
+        priority: int | None = None,
     ):
         import mujoco
 
@@ -126,6 +128,10 @@ class SimRobot:
         self.latency, self.jitter = float(latency), float(jitter)
         self.faults = tuple(faults)
         self.command_timeout = float(command_timeout)
+        if priority is not None and not 1 <= priority <= 99:
+            raise ConfigError("priority", priority, "must be a SCHED_FIFO priority in 1..99")
+        self.priority = priority
+        self.priority_state = "off"  # "on", or why the physics thread did not get it
         self._rng = np.random.default_rng(0 if seed is None else seed)
         name = lambda kind, n: mujoco.mj_name2id(self.model, kind, n)  # noqa: E731
         self._plank = name(mujoco.mjtObj.mjOBJ_BODY, "plank")
@@ -240,6 +246,8 @@ class SimRobot:
         return self._active_at(kind, now - self.origin)
 
     def _run(self) -> None:
+        if self.priority is not None:
+            self.priority_state = realtime.take_fifo(self.priority)
         started = {f: False for f in self.faults}
         n = 0
         while self._running.is_set():

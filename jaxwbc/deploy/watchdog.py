@@ -54,7 +54,7 @@ import numpy as np
 
 from jaxwbc.control import oscillation
 from jaxwbc.control.robot import N_WHEELS
-from jaxwbc.deploy.interface import Command, Reading
+from jaxwbc.deploy.interface import SENSORS, Command, Reading
 from jaxwbc.errors import ConfigError
 
 RULES = (
@@ -145,17 +145,15 @@ class Watchdog:
 
     def age_bounds(self) -> dict[str, float]:
         """{"wrench" | "joints" | "base": the age bound of that sensor, s}."""
-        c = self.config
-        return {"wrench": c.wrench_max_age, "joints": c.joints_max_age, "base": c.base_max_age}
+        return {sensor: getattr(self.config, f"{sensor}_max_age") for sensor in SENSORS}
 
     def derive_age_bounds(self, ages: dict[str, float], margin: float) -> None:
         """Set the sensor-age bounds the config left at `None` to `margin` times the
         oldest sample seen per sensor (`ages`, s), and never below 3 periods."""
-        fields = {"wrench": "wrench_max_age", "joints": "joints_max_age", "base": "base_max_age"}
         derived = {
-            field: max(3 * self._period, margin * ages[sensor])
-            for sensor, field in fields.items()
-            if getattr(self._given, field) is None
+            f"{sensor}_max_age": max(3 * self._period, margin * ages[sensor])
+            for sensor in SENSORS
+            if getattr(self._given, f"{sensor}_max_age") is None
         }
         self.config = dataclasses.replace(self.config, **derived)
 
@@ -219,9 +217,8 @@ class Watchdog:
                           f"for {self._oscillating_for:.2f} s"))  # fmt: skip
         if reading is None:
             return trips
-        for sensor, bound in (
-            ("wrench", c.wrench_max_age), ("joints", c.joints_max_age), ("base", c.base_max_age),
-        ):  # fmt: skip
+        for sensor in SENSORS:
+            bound = getattr(c, f"{sensor}_max_age")
             age = now - reading.stamps[sensor]
             if not age <= bound:
                 trips.append((f"stale-{sensor}", f"{sensor} {_ms(age)} old > {_ms(bound)}"))

@@ -30,17 +30,22 @@ class LoadedController:
         self._call = jax.jit(exported.call)
         # where each field lies, once: a 500 Hz loop packs and unpacks every step
         self._slots = {name: slots(layout) for name, layout in self.layouts.items()}
+        self._input_fields = [(name.removeprefix("obs."), where)
+                              for name, where, *_ in self._slots["input"]]  # fmt: skip
 
     def zero_state(self) -> np.ndarray:
         """A state vector of the right size (use with reset = True on the first call)."""
         return np.zeros(self.layouts["state"]["size"], self.dtype)
 
-    def pack_input(self, obs: ctl.Observation, dt: float, reset: bool) -> np.ndarray:
-        """The input vector for one call, from an `Observation`."""
-        named = {"reset": reset, "dt": dt} | {f"obs.{k}": v for k, v in obs._asdict().items()}
-        vector = np.zeros(self.layouts["input"]["size"], self.dtype)
-        for name, where, *_ in self._slots["input"]:
-            vector[where] = np.ravel(named[name])
+    def pack_input(self, obs: ctl.Observation, dt: float, reset: bool,
+                   out: np.ndarray | None = None) -> np.ndarray:  # fmt: skip
+        """The input vector for one call, from an `Observation`; written into `out` (a
+        vector of the input's size and dtype) where given: a loop that calls every
+        period reuses one."""
+        vector = np.zeros(self.layouts["input"]["size"], self.dtype) if out is None else out
+        given = {"reset": reset, "dt": dt}
+        for field, where in self._input_fields:
+            vector[where] = np.ravel(given[field] if field in given else getattr(obs, field))
         return vector
 
     def params_vector(self, params: ctl.Params | None = None) -> np.ndarray:
@@ -58,7 +63,8 @@ class LoadedController:
         return np.asarray(pack(named, self.dtype))
 
     def unpack_output(self, output) -> dict[str, np.ndarray]:
-        """{"command.wheel_speeds": ..., "info.fault": ...} from an output vector."""
+        """{"command.wheel_speeds": ..., "info.fault": ...} from an output vector: its
+        float fields are read-only views of the vector, not copies."""
         return unpack(np.asarray(output), self._slots["output"])
 
     def unpack_state(self, state) -> dict[str, np.ndarray]:

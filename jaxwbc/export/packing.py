@@ -81,12 +81,13 @@ def slots(vector_layout: Mapping) -> list[tuple[str, slice, tuple, str, str]]:
 def unpack(vector, vector_layout: Mapping | list) -> dict:
     """Inverse of `pack`: the named arrays, back in their own shapes and dtypes.
 
-    `vector_layout` is a header's layout or its precomputed `slots`."""
+    `vector_layout` is a header's layout or its precomputed `slots`. A float field of
+    the vector's own dtype is a view of `vector`, not a copy."""
     fields = vector_layout if isinstance(vector_layout, list) else slots(vector_layout)
     named = {}
     for name, where, shape, kind, dtype in fields:
         chunk = vector[where].reshape(shape)
         if kind != "float":  # integers and booleans travel as exact floats
             chunk = chunk.round()
-        named[name] = chunk.astype(dtype)
+        named[name] = chunk.astype(dtype, copy=False)
     return named

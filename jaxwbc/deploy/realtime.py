@@ -1,0 +1,60 @@
+"""Real-time scheduling and locked memory for `jaxwbc run --realtime`, where permitted.
+
+The loop's thread takes SCHED_FIFO priority `LOOP_PRIORITY`, as ros2_control's
+controller manager does; the simulated robot's physics thread (`--robot sim`) takes
+`ROBOT_PRIORITY`, one step below, standing in for a real robot's own controller, which
+the machine's other work never delays either. On a core they share, the loop goes
+first. The process's memory is locked as it is touched (`mlockall(MCL_CURRENT |
+MCL_FUTURE | MCL_ONFAULT)`: no page fault waits for the disk, and memory reserved but
+never used is not locked). Where the user may not (no CAP_SYS_NICE or rtprio limit, a
+memlock limit), each says why in one line and the normal mode stays.
+"""
+
+from __future__ import annotations
+
+import ctypes
+import ctypes.util
+import os
+import threading
+
+LOOP_PRIORITY = 80  # SCHED_FIFO, as ros2_control's controller manager (above the
+#   kernel's interrupt threads only in name: a PREEMPT_RT kernel's are at 50)
+ROBOT_PRIORITY = LOOP_PRIORITY - 1
+_MCL_CURRENT, _MCL_FUTURE, _MCL_ONFAULT = 1, 2, 4  # <sys/mman.h>
+
+
+def take_fifo(priority: int) -> str:
+    """SCHED_FIFO `priority` for the calling thread: "on", or why not (one line)."""
+    try:
+        os.sched_setscheduler(threading.get_native_id(), os.SCHED_FIFO, os.sched_param(priority))
+    except OSError as error:
+        return (f"SCHED_FIFO {priority} refused ({error.strerror}): needs CAP_SYS_NICE or "
+                "an rtprio limit (ulimit -r)")  # fmt: skip
+    return "on"
+
+
+def enter(state: dict, priority: int = LOOP_PRIORITY):
+    """SCHED_FIFO for the calling thread and locked memory, each where permitted; `state`
+    gets {"scheduler": "on" | why not, "memory": "on" | why not}. Returns the undo."""
+    undo = []
+    thread = threading.get_native_id()
+    before = os.sched_getscheduler(thread), os.sched_getparam(thread)
+    state["scheduler"] = take_fifo(priority)
+    if state["scheduler"] == "on":
+        undo.append(lambda: os.sched_setscheduler(thread, before[0], before[1]))
+    libc = ctypes.CDLL(ctypes.util.find_library("c"), use_errno=True)
+    if libc.mlockall(_MCL_CURRENT | _MCL_FUTURE | _MCL_ONFAULT) == 0:
+        state["memory"] = "on"
+        undo.append(libc.munlockall)
+    else:
+        state["memory"] = (f"mlockall refused ({os.strerror(ctypes.get_errno())}): needs "
+                           "CAP_IPC_LOCK or a memlock limit (ulimit -l)")  # fmt: skip
+
+    def leave():
+        for action in reversed(undo):
+            try:
+                action()
+            except OSError:
+                pass
+
+    return leave
