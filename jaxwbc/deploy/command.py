@@ -4,6 +4,8 @@ from __future__ import annotations
 
 import argparse
 
+from jaxwbc.deploy.speed_profile import PROFILES
+
 
 def add_parsers(add_command) -> None:
     """Register `run` and `replay` with the CLI's `add_command`."""
@@ -32,7 +34,7 @@ def add_parsers(add_command) -> None:
                      help="stop after S seconds (none: until Ctrl-C)")  # fmt: skip
     run.add_argument("--log", default=None, metavar="PATH",
                      help="the MCAP log, a new file (default: run-DATE-TIME.mcap)")  # fmt: skip
-    run.add_argument("--profile", choices=("collaborative", "full"), default="collaborative",
+    run.add_argument("--profile", choices=tuple(PROFILES), default="collaborative",
                      help="speed limits (jaxwbc/deploy/speed_profile.py)")  # fmt: skip
     run.add_argument("--watchdog", metavar="FILE", default=None,
                      help="TOML with a [watchdog] table of thresholds")  # fmt: skip

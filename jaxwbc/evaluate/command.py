@@ -4,6 +4,9 @@ from __future__ import annotations
 
 import argparse
 
+from jaxwbc.evaluate.run import PRESETS
+from jaxwbc.sim.plant import PLANTS
+
 
 def add_parser(add_command) -> None:
     """Register `evaluate` with the CLI's `add_command`."""
@@ -21,9 +24,9 @@ def add_parser(add_command) -> None:
     parser.add_argument("--out", default="evaluate-out", metavar="DIR", help="output directory")
     parser.add_argument("--params", action="append", default=None, metavar="FILE",
                         help="a parameter file to compare too (repeatable)")  # fmt: skip
-    parser.add_argument("--plant", default=None, choices=("kinematic", "mjx"),
+    parser.add_argument("--plant", default=None, choices=PLANTS,
                         help="override the spec's plant (none: the spec's)")  # fmt: skip
-    parser.add_argument("--preset", default=None, choices=("default", "paper", "paper_twist"),
+    parser.add_argument("--preset", default=None, choices=PRESETS,
                         help="override the spec's preset (none: the spec's)")  # fmt: skip
     parser.add_argument("--draws", type=int, default=None, metavar="N",
                         help="override the spec's operator draws per scenario")  # fmt: skip
