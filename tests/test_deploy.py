@@ -1,5 +1,6 @@
-"""The real-time runtime: watchdogs on the simulated robot in real time, the MCAP log
-(crash-safe), replay, the speed profile, and the hardware adapters' maths against MuJoCo."""
+"""The real-time runtime: the watchdogs on the simulated robot in real time, the MCAP
+log (crash-safe), replay, the real-time mode and the default run. The rules on synthetic
+readings and the speed guard are in test_watchdog.py, the adapters in test_adapters.py."""
 
 from __future__ import annotations
 
@@ -15,7 +16,6 @@ import threading
 import time
 
 import jax.numpy as jnp
-import mujoco
 import numpy as np
 import pytest
 
@@ -24,13 +24,12 @@ from jaxwbc import export, mcap_log
 from jaxwbc.control import oscillation
 from jaxwbc.deploy import command as deploy_command
 from jaxwbc.deploy import faults as faults_lib
-from jaxwbc.deploy import mir, realtime, speed_profile, ur
+from jaxwbc.deploy import realtime, speed_profile
 from jaxwbc.deploy import watchdog as watchdog_lib
 from jaxwbc.deploy.backend import ArtifactBackend, LiveBackend
-from jaxwbc.deploy.interface import Command, Reading
+from jaxwbc.deploy.interface import Command
 from jaxwbc.deploy.loop import RealTimeLoop
 from jaxwbc.deploy.sim_robot import SimRobot
-from jaxwbc.sim import model as model_lib
 
 RATE = 200.0  # Hz: the tests' control rate (CI's two cores also run the simulation)
 PERIOD = 1.0 / RATE
@@ -295,69 +294,12 @@ def test_replay_reproduces_the_logged_commands_exactly(recorded_run, tmp_path, c
     assert float(re.search(r"difference: (\S+)", last).group(1)) > 1e-3
 
 
-def _reading(force: float, stamp: float) -> Reading:
-    return Reading(
-        wrench=np.array([force, 0, 0, 0, 0, 0.0]), base_pose=np.zeros(3), q_arm=np.zeros(6),
-        stamps=dict.fromkeys(("wrench", "base", "joints"), stamp), command_stamp=stamp,
-        obstacles=np.zeros((1, 3)), obstacle_velocities=np.zeros((1, 3)),
-        obstacle_mask=np.zeros(1, bool),
-    )  # fmt: skip
-
-
-@pytest.mark.parametrize(("fall_time", "trips"), [(0.0, True), (0.1, True), (0.6, False)])
-def test_grip_lost_rule_on_a_release_and_on_a_slow_stop(fall_time, trips):
-    """A steady 15 N pull that falls to zero in `fall_time` (linearly): a release trips
-    within the window, a person slowing to a stop over 0.6 s does not."""
-    period = 0.002
-    watchdog = watchdog_lib.Watchdog(watchdog_lib.WatchdogConfig(), period)
-    config = watchdog.config
-    tripped_at = None
-    for k in range(1000):
-        t = k * period
-        force = 15.0 * float(np.clip(1 - (t - 1.0) / fall_time, 0, 1)) if fall_time else (
-            15.0 if t < 1.0 else 0.0)  # fmt: skip
-        rules = [rule for rule, _ in watchdog.check(t, _reading(force, t))]
-        if "grip-lost" in rules and tripped_at is None:
-            tripped_at = t
-    assert (tripped_at is not None) == trips
-    if trips:  # the low-pass reaches grip_force_to after ln(15 / 2) time constants
-        delay = fall_time + config.grip_filter * math.log(15.0 / config.grip_force_to)
-        assert 1.0 < tripped_at <= 1.0 + delay + 2 * period
-
-
-def test_safe_stop_ramps_linearly_to_zero_in_the_closed_form_time():
-    config = watchdog_lib.WatchdogConfig(wheel_deceleration=10.0, joint_deceleration=2.0,
-                                         ramp_time_max=0.5)  # fmt: skip
-    stop = watchdog_lib.SafeStop(config)
-    last = Command(np.array([4.0, -2.0]), np.array([0.3, 0, 0, 0, 0, -0.1]))
-    stop.trip(1.0, last)
-    assert stop.ramp_time == pytest.approx(max(4.0 / 10.0, 0.3 / 2.0))  # the wheels bound it
-    for t in (1.0, 1.1, 1.3):
-        np.testing.assert_allclose(stop.command(t).vector(), last.vector() * (1 - (t - 1.0) / 0.4))
-    assert (stop.command(1.41).vector() == 0).all() and stop.mode == watchdog_lib.LATCHED
-    assert (stop.command(5.0).vector() == 0).all()  # latched until reset
-    fast = Command(np.array([40.0, 40.0]), np.zeros(6))
-    stop.reset()
-    stop.trip(0.0, fast)
-    assert stop.ramp_time == 0.5  # the bound on the ramp's time wins over the deceleration
-
-
 def test_every_rule_of_the_watchdog_has_its_trip_tested():
     """`watchdog.RULES` is the list the docs give; each rule is armed by a fault test
     (`ARMED`) or by the deadline and controller-fault test, so a rule added without a
     test fails here."""
     assert set(ARMED) | {"deadline", "controller-fault"} == set(watchdog_lib.RULES)
     assert len(watchdog_lib.RULES) == len(set(watchdog_lib.RULES))
-
-
-def test_watchdog_config_errors_name_the_field():
-    with pytest.raises(jaxwbc.ConfigError, match=r"watchdog.force_limt=1: unknown key"):
-        watchdog_lib.WatchdogConfig.from_dict({"force_limt": 1})
-    with pytest.raises(jaxwbc.ConfigError, match=r"watchdog.comm_timeout=-1: must be a finite"):
-        watchdog_lib.WatchdogConfig.from_dict({"comm_timeout": -1})
-    with pytest.raises(jaxwbc.ConfigError, match=r"--inject='stale@1'"):
-        faults_lib.parse("stale@1")
-    assert faults_lib.parse("comm-loss@1.5+0.25") == faults_lib.Fault("comm-loss", 1.5, 0.25)
 
 
 def test_the_simulated_robot_in_its_own_process_relays_readings_commands_and_faults():
@@ -386,132 +328,6 @@ def test_the_simulated_robot_in_its_own_process_relays_readings_commands_and_fau
         assert robot.events() == []  # each event once
     finally:
         robot.close()
-
-
-def test_oscillation_rule_times_the_stretch_above_the_limit():
-    config = watchdog_lib.WatchdogConfig()
-    watchdog = watchdog_lib.Watchdog(config, PERIOD)
-    above = config.oscillation_limit * 1.01
-
-    def stretch(index, seconds, start):
-        for k in range(round(seconds / PERIOD) + 1):
-            watchdog.note_controller(False, start + k * PERIOD, index)
-        return [rule for rule, _ in watchdog.check(start + seconds, None)]
-
-    assert stretch(above, config.oscillation_duration - 2 * PERIOD, 0.0) == []
-    assert stretch(config.oscillation_limit, PERIOD, 10.0) == []  # at the limit: calm again
-    assert stretch(above, config.oscillation_duration - 2 * PERIOD, 20.0) == []
-    assert stretch(above, config.oscillation_duration, 30.0) == ["oscillation"]
-    watchdog.clear_counts()  # a trip restarts the clock
-    assert [rule for rule, _ in watchdog.check(40.0, None)] == []
-
-
-def test_speed_profile_lowers_the_box_and_the_guard_meets_every_limit():
-    params, robot = jaxwbc.Params.default(), jaxwbc.Robot.mir100_ur10e()
-    profile = speed_profile.PROFILES["collaborative"]
-    limits = profile.limits(params, robot)
-    np.testing.assert_allclose(limits[:2], 0.6 / 0.0625)
-    np.testing.assert_allclose(limits[2:], 1.0)
-    np.testing.assert_allclose(profile.params(params, robot).get("joint_speed_max"), 1.0)
-    guard = speed_profile.Guard(profile, params, robot)
-    # the wheels at twice their limit, straight ahead: scaled by 2, direction kept
-    straight = Command(np.array([19.2, 19.2]), np.zeros(6))
-    guarded, limited = guard(straight, None)
-    assert limited
-    np.testing.assert_allclose(guarded.vector(), straight.vector() / 2)
-    # wheels within their limit can still spin the base: the yaw rate bounds that
-    spin = Command(np.array([-9.0, 9.0]), np.zeros(6))
-    guarded, limited = guard(spin, None)
-    yaw = 0.0625 * (guarded.wheel_speeds[1] - guarded.wheel_speeds[0]) / 0.4452
-    assert limited and yaw == pytest.approx(0.5)
-    # the far end's speed, against MuJoCo's own velocity of the plank_end site
-    reading = _reading(0.0, 0.0)
-    q = np.asarray(robot.q_home)
-    reading = dataclasses.replace(reading, q_arm=q)
-    arm = Command(np.zeros(2), np.array([0.9, 0, 0, 0, 0, 0]))  # within every joint limit
-    guarded, limited = guard(arm, reading)
-    model, data = _mujoco_pose(np.zeros(3), q)
-    data.qvel[3:9] = guarded.joint_speeds
-    mujoco.mj_forward(model, data)
-    velocity = np.zeros(6)
-    mujoco.mj_objectVelocity(model, data, mujoco.mjtObj.mjOBJ_SITE, model.site("plank_end").id,
-                             velocity, 0)  # fmt: skip
-    assert limited and np.linalg.norm(velocity[3:]) == pytest.approx(1.2, rel=1e-9)
-    assert guard(guarded, reading) == (guarded, False)
-
-
-def _mujoco_pose(base_pose, q_arm):
-    model = model_lib.load_model()
-    data = mujoco.MjData(model)
-    data.qpos[:3], data.qpos[3:9] = base_pose, q_arm
-    mujoco.mj_forward(model, data)
-    return model, data
-
-
-def test_ur_wrench_to_world_against_mujoco_frames():
-    robot = jaxwbc.Robot.mir100_ur10e()
-    rng = np.random.default_rng(0)
-    for _ in range(5):
-        base_pose = np.array([*rng.uniform(-2, 2, 2), rng.uniform(-np.pi, np.pi)])
-        q_arm = rng.uniform(-np.pi, np.pi, 6)
-        model, data = _mujoco_pose(base_pose, q_arm)
-        arm_base = data.xmat[model.body("arm_base").id].reshape(3, 3)
-        p_tool = data.site_xpos[model.site("tool").id]
-        R_flange = data.site_xmat[model.site("flange").id].reshape(3, 3)
-        tcp = np.array([0.0, 0.05, 0.12])  # a TCP set elsewhere than the grasp point
-        p_tcp = data.site_xpos[model.site("flange").id] + R_flange @ tcp
-        force, torque = rng.normal(0, 20, 3), rng.normal(0, 5, 3)  # world, about the tool
-        # what UR would report: arm-base frame, torque about its TCP
-        reading = np.concatenate(
-            [arm_base.T @ force, arm_base.T @ (torque + np.cross(p_tool - p_tcp, force))]
-        )
-        np.testing.assert_allclose(
-            ur.wrench_to_world(robot, base_pose, q_arm, reading, tcp),
-            np.concatenate([force, torque]), atol=1e-9,
-        )  # fmt: skip
-
-
-def test_mir_wheels_and_twist_against_mujoco_rigid_body_motion():
-    robot = jaxwbc.Robot.mir100_ur10e()
-    rng = np.random.default_rng(1)
-    half = float(robot.wheel_separation) / 2
-    for _ in range(5):
-        wheels = rng.uniform(-10, 10, 2)
-        v, omega = mir.twist_from_wheels(robot, wheels)
-        np.testing.assert_allclose(mir.wheels_from_twist(robot, v, omega), wheels, atol=1e-12)
-        heading = rng.uniform(-np.pi, np.pi)
-        model, data = _mujoco_pose([0.3, -0.2, heading], np.zeros(6))
-        data.qvel[:3] = [v * np.cos(heading), v * np.sin(heading), omega]
-        mujoco.mj_forward(model, data)
-        twist = np.zeros(6)  # MuJoCo's own velocity of the base body: [angular, linear]
-        mujoco.mj_objectVelocity(model, data, mujoco.mjtObj.mjOBJ_BODY, model.body("base").id,
-                                 twist, 0)  # fmt: skip
-        R = data.xmat[model.body("base").id].reshape(3, 3)
-        for side, wheel in ((+1, wheels[0]), (-1, wheels[1])):  # left wheel at +y
-            lever = R @ np.array([0.0, side * half, 0.0])
-            contact = twist[3:] + np.cross(twist[:3], lever)
-            speed = contact @ R[:, 0] / float(robot.wheel_radius)
-            assert speed == pytest.approx(wheel, abs=1e-9)
-
-
-def test_adapters_without_the_extra_say_how_to_install_it(monkeypatch):
-    monkeypatch.setitem(sys.modules, "rtde_control", None)  # as if ur_rtde were missing
-    with pytest.raises(jaxwbc.UserError, match=re.escape("pip install 'jaxwbc[robot]'")) as error:
-        ur.UrArm("192.0.2.1")
-    assert "\n" not in str(error.value)
-
-
-def test_mir_base_holds_the_last_pose_with_its_age():
-    sent = []
-    base = mir.MirBase(lambda v, w: sent.append((v, w)), axis_offset=0.1)
-    assert math.isinf(base.pose()[1])
-    base.update_pose(1.0, 2.0, np.pi / 2, stamp=5.0)
-    pose, stamp = base.pose()
-    np.testing.assert_allclose(pose, [1.0, 2.1, np.pi / 2], atol=1e-12)
-    assert stamp == 5.0
-    base.send([2.0, 4.0], stamp=6.0)
-    assert sent[-1] == pytest.approx((0.0625 * 3.0, 0.0625 * 2.0 / 0.4452))
-    assert base.command_stamp == 6.0
 
 
 @pytest.mark.parametrize("permitted", [True, False])

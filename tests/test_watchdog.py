@@ -1,0 +1,129 @@
+"""The safety layer below the controller, on synthetic readings: the watchdog's rules,
+the safe stop's ramp, the configuration's errors, and the speed guard against MuJoCo's
+own velocities. The rules in real time on the simulated robot are in test_deploy.py."""
+
+from __future__ import annotations
+
+import dataclasses
+import math
+
+import mujoco
+import numpy as np
+import pytest
+
+import jaxwbc
+from jaxwbc.deploy import faults as faults_lib
+from jaxwbc.deploy import speed_profile
+from jaxwbc.deploy import watchdog as watchdog_lib
+from jaxwbc.deploy.interface import Command, Reading
+
+PERIOD = 1.0 / 200.0
+
+
+def _reading(force: float, stamp: float) -> Reading:
+    return Reading(
+        wrench=np.array([force, 0, 0, 0, 0, 0.0]), base_pose=np.zeros(3), q_arm=np.zeros(6),
+        stamps=dict.fromkeys(("wrench", "base", "joints"), stamp), command_stamp=stamp,
+        obstacles=np.zeros((1, 3)), obstacle_velocities=np.zeros((1, 3)),
+        obstacle_mask=np.zeros(1, bool),
+    )  # fmt: skip
+
+
+@pytest.mark.parametrize(("fall_time", "trips"), [(0.0, True), (0.1, True), (0.6, False)])
+def test_grip_lost_rule_on_a_release_and_on_a_slow_stop(fall_time, trips):
+    """A steady 15 N pull that falls to zero in `fall_time` (linearly): a release trips
+    within the window, a person slowing to a stop over 0.6 s does not."""
+    period = 0.002
+    watchdog = watchdog_lib.Watchdog(watchdog_lib.WatchdogConfig(), period)
+    config = watchdog.config
+    tripped_at = None
+    for k in range(1000):
+        t = k * period
+        force = 15.0 * float(np.clip(1 - (t - 1.0) / fall_time, 0, 1)) if fall_time else (
+            15.0 if t < 1.0 else 0.0)  # fmt: skip
+        rules = [rule for rule, _ in watchdog.check(t, _reading(force, t))]
+        if "grip-lost" in rules and tripped_at is None:
+            tripped_at = t
+    assert (tripped_at is not None) == trips
+    if trips:  # the low-pass reaches grip_force_to after ln(15 / 2) time constants
+        delay = fall_time + config.grip_filter * math.log(15.0 / config.grip_force_to)
+        assert 1.0 < tripped_at <= 1.0 + delay + 2 * period
+
+
+def test_safe_stop_ramps_linearly_to_zero_in_the_closed_form_time():
+    config = watchdog_lib.WatchdogConfig(wheel_deceleration=10.0, joint_deceleration=2.0,
+                                         ramp_time_max=0.5)  # fmt: skip
+    stop = watchdog_lib.SafeStop(config)
+    last = Command(np.array([4.0, -2.0]), np.array([0.3, 0, 0, 0, 0, -0.1]))
+    stop.trip(1.0, last)
+    assert stop.ramp_time == pytest.approx(max(4.0 / 10.0, 0.3 / 2.0))  # the wheels bound it
+    for t in (1.0, 1.1, 1.3):
+        np.testing.assert_allclose(stop.command(t).vector(), last.vector() * (1 - (t - 1.0) / 0.4))
+    assert (stop.command(1.41).vector() == 0).all() and stop.mode == watchdog_lib.LATCHED
+    assert (stop.command(5.0).vector() == 0).all()  # latched until reset
+    fast = Command(np.array([40.0, 40.0]), np.zeros(6))
+    stop.reset()
+    stop.trip(0.0, fast)
+    assert stop.ramp_time == 0.5  # the bound on the ramp's time wins over the deceleration
+
+
+def test_watchdog_config_errors_name_the_field():
+    with pytest.raises(jaxwbc.ConfigError, match=r"watchdog.force_limt=1: unknown key"):
+        watchdog_lib.WatchdogConfig.from_dict({"force_limt": 1})
+    with pytest.raises(jaxwbc.ConfigError, match=r"watchdog.comm_timeout=-1: must be a finite"):
+        watchdog_lib.WatchdogConfig.from_dict({"comm_timeout": -1})
+    with pytest.raises(jaxwbc.ConfigError, match=r"--inject='stale@1'"):
+        faults_lib.parse("stale@1")
+    assert faults_lib.parse("comm-loss@1.5+0.25") == faults_lib.Fault("comm-loss", 1.5, 0.25)
+
+
+def test_oscillation_rule_times_the_stretch_above_the_limit():
+    config = watchdog_lib.WatchdogConfig()
+    watchdog = watchdog_lib.Watchdog(config, PERIOD)
+    above = config.oscillation_limit * 1.01
+
+    def stretch(index, seconds, start):
+        for k in range(round(seconds / PERIOD) + 1):
+            watchdog.note_controller(False, start + k * PERIOD, index)
+        return [rule for rule, _ in watchdog.check(start + seconds, None)]
+
+    assert stretch(above, config.oscillation_duration - 2 * PERIOD, 0.0) == []
+    assert stretch(config.oscillation_limit, PERIOD, 10.0) == []  # at the limit: calm again
+    assert stretch(above, config.oscillation_duration - 2 * PERIOD, 20.0) == []
+    assert stretch(above, config.oscillation_duration, 30.0) == ["oscillation"]
+    watchdog.clear_counts()  # a trip restarts the clock
+    assert [rule for rule, _ in watchdog.check(40.0, None)] == []
+
+
+def test_speed_profile_lowers_the_box_and_the_guard_meets_every_limit(posed_model):
+    params, robot = jaxwbc.Params.default(), jaxwbc.Robot.mir100_ur10e()
+    profile = speed_profile.PROFILES["collaborative"]
+    limits = profile.limits(params, robot)
+    np.testing.assert_allclose(limits[:2], 0.6 / 0.0625)
+    np.testing.assert_allclose(limits[2:], 1.0)
+    np.testing.assert_allclose(profile.params(params, robot).get("joint_speed_max"), 1.0)
+    guard = speed_profile.Guard(profile, params, robot)
+    # the wheels at twice their limit, straight ahead: scaled by 2, direction kept
+    straight = Command(np.array([19.2, 19.2]), np.zeros(6))
+    guarded, limited = guard(straight, None)
+    assert limited
+    np.testing.assert_allclose(guarded.vector(), straight.vector() / 2)
+    # wheels within their limit can still spin the base: the yaw rate bounds that
+    spin = Command(np.array([-9.0, 9.0]), np.zeros(6))
+    guarded, limited = guard(spin, None)
+    yaw = 0.0625 * (guarded.wheel_speeds[1] - guarded.wheel_speeds[0]) / 0.4452
+    assert limited and yaw == pytest.approx(0.5)
+    # the far end's speed, against MuJoCo's own velocity of the plank_end site
+    reading = _reading(0.0, 0.0)
+    q = np.asarray(robot.q_home)
+    reading = dataclasses.replace(reading, q_arm=q)
+    arm = Command(np.zeros(2), np.array([0.9, 0, 0, 0, 0, 0]))  # within every joint limit
+    guarded, limited = guard(arm, reading)
+    model, data = posed_model(np.zeros(3), q)
+    data.qvel[3:9] = guarded.joint_speeds
+    mujoco.mj_forward(model, data)
+    velocity = np.zeros(6)
+    mujoco.mj_objectVelocity(model, data, mujoco.mjtObj.mjOBJ_SITE, model.site("plank_end").id,
+                             velocity, 0)  # fmt: skip
+    assert limited and np.linalg.norm(velocity[3:]) == pytest.approx(1.2, rel=1e-9)
+    assert guard(guarded, reading) == (guarded, False)
