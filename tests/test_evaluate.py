@@ -17,7 +17,7 @@ from jaxwbc import params_file, sim
 from jaxwbc.evaluate import bootstrap
 from jaxwbc.evaluate import run as evaluate_lib
 
-FIXED = jaxwbc.Params.default().replace(alpha_a=0.0, alpha_d=0.0)
+FIXED = jaxwbc.Params.default().fixed_admittance()
 
 
 def test_the_impulse_response_of_the_fixed_admittance_is_the_closed_form():

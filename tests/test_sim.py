@@ -31,11 +31,6 @@ _rollout = jax.jit(loop.rollout)
 _rollout_batch = jax.jit(jax.vmap(loop.rollout, in_axes=(None, 0, None)))
 
 
-def fixed_admittance(params):
-    """The paper's comparison: M = M_f, D = D_f (no adaptation)."""
-    return params.replace(alpha_a=jnp.asarray(0.0), alpha_d=jnp.asarray(0.0))
-
-
 def stack(*trees):
     return jax.tree.map(lambda *leaves: jnp.stack(leaves), *trees)
 
@@ -146,7 +141,7 @@ def corridor():
     """One run of the corridor: [default params, fixed admittance], kinematic plant."""
     scenario = scenario_lib.builtin("corridor")
     params = jaxwbc.Params.default()
-    metrics, log = _rollout_batch(scenario, stack(params, fixed_admittance(params)), KINEMATIC)
+    metrics, log = _rollout_batch(scenario, stack(params, params.fixed_admittance()), KINEMATIC)
     return scenario, params, metrics, log
 
 
@@ -336,7 +331,7 @@ def corridor_mjx(mjx_plant):
     """The corridor on the default (MJX) plant: [default params, fixed admittance]."""
     scenario = scenario_lib.builtin("corridor")
     params = jaxwbc.Params.default()
-    metrics, log = _rollout_batch(scenario, stack(params, fixed_admittance(params)), mjx_plant)
+    metrics, log = _rollout_batch(scenario, stack(params, params.fixed_admittance()), mjx_plant)
     return scenario, params, metrics, log
 
 
