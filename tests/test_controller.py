@@ -303,6 +303,49 @@ def test_with_every_barrier_off_and_a_full_tank_the_qp_does_nothing():
         assert int(info.fault) == 0
 
 
+def test_a_binding_speed_bound_slows_the_motion_along_its_own_direction():
+    """The admittance turns while driving on (0.5 m/s, 0.4 rad/s) with the wheels bound
+    to 3 rad/s: the command is the unbounded one, W-pinv J xd_a computed here, scaled as
+    a whole into the box, so the steering survives (clipping the binding wheel alone
+    would cut it), and the admittance keeps the scaled velocity: its kinetic energy
+    1/2 xd^T M xd can only fall (the passivity of the scaling)."""
+    free = PARAMS.replace(
+        enable_safety=False, enable_inner_cylinder=False, enable_outer_cylinder=False,
+        enable_joint_limits=False, tank_energy_init=jnp.asarray(1e6),
+        tank_energy_max=jnp.asarray(1e6),
+    )  # fmt: skip
+    bound = free.replace(wheel_speed_max=jnp.asarray(3.0))
+    base, q_arm = jnp.zeros(3), ROBOT.q_home
+    obs = jaxwbc.Observation.create([10.0, 0, 0, 0, 0, 2.0], base, q_arm, dtype=jnp.float64)
+    step = jax.jit(jaxwbc.step)
+    results = {}
+    for name, params in (("free", free), ("bound", bound)):
+        state = jaxwbc.init(params, ROBOT, obs)
+        state = state._replace(velocity=jnp.asarray([0.5, 0, 0, 0, 0, 0.4]))
+        results[name] = step(params, ROBOT, state, obs, DT)
+    _, free_state, free_info = results["free"]
+    command, bound_state, bound_info = results["bound"]
+    J = np.asarray(kinematics.jacobian(ROBOT, base, q_arm))
+    scale = 1 / np.sqrt(np.asarray(PARAMS.motion.qdot_weight))
+    unbounded = scale * (np.linalg.pinv(J * scale) @ np.asarray(free_info.admittance_velocity))
+    assert float(free_info.speed_scale) == 1.0
+    box = np.concatenate([[3.0, 3.0], np.asarray(PARAMS.motion.joint_speed_max)])
+    s = 1.0 / np.max(np.abs(unbounded) / box)
+    assert s < 0.5  # the bound binds, and the wheels differ: the base steers
+    assert abs(unbounded[1] - unbounded[0]) > 0.1 * abs(unbounded[0])
+    qdot = np.concatenate([command.wheel_speeds, command.joint_speeds])
+    np.testing.assert_allclose(qdot, s * unbounded, atol=1e-9)
+    assert np.all(np.abs(qdot) <= box + 1e-9)
+    np.testing.assert_allclose(float(bound_info.speed_scale), s, rtol=1e-12)
+    np.testing.assert_allclose(bound_state.velocity, s * free_state.velocity, atol=1e-12)
+
+    def kinetic(state):
+        return 0.5 * float(np.sum(np.asarray(state.mass) * np.asarray(state.velocity) ** 2))
+
+    np.testing.assert_allclose(kinetic(bound_state), s**2 * kinetic(free_state), rtol=1e-9)
+    assert int(bound_info.fault) == 0
+
+
 # --- faults and configuration --------------------------------------------------------
 
 

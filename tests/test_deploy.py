@@ -385,25 +385,29 @@ def test_realtime_mode_takes_fifo_and_locked_memory_or_says_why_not(
     assert os.sched_getscheduler(thread) == before  # undone when the run ends
 
 
+@pytest.mark.parametrize("controller", ["artifact", "live"])
 def test_a_default_run_on_the_simulated_robot_runs_the_controller_every_cycle(
-    recorded_run, tmp_path
+    controller, recorded_run, tmp_path
 ):
-    """`jaxwbc run --artifact c.jaxwbc --robot sim --duration 10` as docs/robot.md has it
-    (the artifact: `jaxwbc export`'s defaults, the default Params), nothing relaxed: at
-    its default 500 Hz the controller runs on at least 99% of the cycles and no rule
-    trips. Where this machine cannot step the controller within the period (the start-up
-    check, a `warning` event and a line on stdout), or stalls the loop or the simulated
-    robot until a rule of pace trips (`PACE_RULES`, and no other rule), the test skips
-    saying so: that is the machine's pace of the day, which `benchmarks/loop_timing.py`
-    measures, not the controller's doing. A rule of the interaction (the wrench limit,
+    """`jaxwbc run --robot sim --duration 10` (the live controller with the default
+    Params under the collaborative profile's speed box) and `jaxwbc run --artifact
+    c.jaxwbc ...` as docs/robot.md has it (`jaxwbc export`'s defaults; the speed guard
+    holds the profile), nothing relaxed: at its default 500 Hz the controller runs on
+    at least 99% of the cycles and no rule trips. Where this machine cannot step the
+    controller within the period (the start-up check, a `warning` event and a line on
+    stdout), or stalls the loop or the simulated robot until a rule of pace trips
+    (`PACE_RULES`, and no other rule), the test skips saying so: that is the machine's
+    pace of the day, which `benchmarks/loop_timing.py` measures, not the controller's
+    doing. A rule of the interaction (the wrench limit,
     oscillation, a non-finite value, a controller fault) fails it, unless the loop had
     lost more than 1% of its periods before it tripped (a loaded machine: the closed loop
     was not at its rate; seen once on CI, an `oscillation` trip at 2 s)."""
     path = tmp_path / "run.mcap"
     artifact = recorded_run[0].parent / "c.jaxwbc"
+    which = ["--artifact", str(artifact)] if controller == "artifact" else []
     done = subprocess.run(
-        [sys.executable, "-m", "jaxwbc.cli", "run", "--artifact", str(artifact), "--robot",
-         "sim", "--duration", "10", "--log", str(path)],
+        [sys.executable, "-m", "jaxwbc.cli", "run", *which, "--robot", "sim",
+         "--duration", "10", "--log", str(path)],
         capture_output=True, text=True, timeout=300,
     )  # fmt: skip
     assert done.returncode == 0, done.stderr[-2000:]

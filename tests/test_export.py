@@ -158,8 +158,11 @@ def test_example_runs_without_jaxwbc_and_reproduces_the_live_commands(
     assert result.returncode == 0, result.stderr
     assert "jaxwbc imported: False" in result.stdout
     produced = np.load(out)
-    np.testing.assert_array_equal(produced["wheel_speeds"], baked_replay[0])
-    np.testing.assert_array_equal(produced["joint_speeds"], baked_replay[1])
+    # The example runs the step's loop in-line (`runtime.IN_LINE_FLAGS`, as `jaxwbc run`
+    # does); this process does not: other generated code, a few ulps apart. Bit for bit
+    # under one setting is `jaxwbc replay`'s test of a `jaxwbc run` log (test_deploy).
+    np.testing.assert_allclose(produced["wheel_speeds"], baked_replay[0], rtol=0, atol=1e-12)
+    np.testing.assert_allclose(produced["joint_speeds"], baked_replay[1], rtol=0, atol=1e-12)
     np.testing.assert_allclose(produced["joint_speeds"], commands.joint_speeds, atol=1e-12)
     assert produced["fault"][90] == 1 and np.all(np.delete(produced["fault"], 90) == 0)
 
@@ -226,15 +229,19 @@ def test_live_controller_class_matches_the_jitted_step(recorded):
             state = jaxwbc.init(PARAMS, ROBOT, obs)
         command = controller.step(obs)
         expected, state, info = step(state, obs, DT)
-        np.testing.assert_array_equal(command.joint_speeds, expected.joint_speeds)
-        np.testing.assert_array_equal(command.wheel_speeds, expected.wheel_speeds)
-    assert float(controller.state.tank_energy) == float(state.tank_energy)
+        # the Controller runs the step in-line (`live.in_line`) around packed vectors: a
+        # different XLA graph of the same function, at most a few ulps apart
+        np.testing.assert_allclose(command.joint_speeds, expected.joint_speeds, rtol=0, atol=1e-12)
+        np.testing.assert_allclose(command.wheel_speeds, expected.wheel_speeds, rtol=0, atol=1e-12)
+    np.testing.assert_allclose(controller.state.tank_energy, state.tank_energy, rtol=1e-12)
     for mine, expected in zip(
         jax.tree.leaves(controller.state), jax.tree.leaves(state), strict=True
     ):
         # the packed state round-trips; a leaf that is no output may be fused otherwise (1 ulp)
         np.testing.assert_allclose(mine, expected, rtol=1e-12, atol=1e-12)
-    np.testing.assert_array_equal(controller.info.oscillation_index, info.oscillation_index)
+    np.testing.assert_allclose(
+        controller.info.oscillation_index, info.oscillation_index, rtol=1e-12
+    )
 
 
 # --- damaged and mismatched artifacts ---------------------------------------------------

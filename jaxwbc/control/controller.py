@@ -17,6 +17,9 @@ Discrete-time and design choices (see also `admittance`, `barriers`, `tank`):
   result does not feed back into it, except where the tank limits it: then its velocity
   is scaled down along its own direction before the QP (`tank.energy_limited_scale`),
   so the tank row does not bend the command and the state follows what is implemented.
+- Where a drive's speed bound binds, the admittance velocity is likewise scaled down
+  along its own direction until qdot_adm fits the box (`problem.speed_limited_scale`):
+  the command keeps its direction instead of the box clipping the steering away.
 - The mass is passive by construction (`admittance.advance`): a step integrates with
   the previous step's mass, whose growth is bounded by what the damping dissipated.
 - The tank is charged with the work of the reading on the measured tool motion
@@ -362,6 +365,7 @@ class Info(NamedTuple):
     power: jax.Array  # () W: the port's measured power over the last period, W_k / dt
     hand_wrench: jax.Array  # (6,) the reading with the load's inertia added back (`load`)
     energy_scale: jax.Array  # () in [0, 1]: the tank's scaling of the admittance velocity
+    speed_scale: jax.Array  # () in (0, 1]: the speed box's scaling of it (`problem`)
     oscillation_index: jax.Array  # () N: RMS of the force above the operator's bandwidth
     intention: jax.Array  # (6,) int32: +1 accelerating, -1 decelerating
     mass: jax.Array  # (6,)
@@ -465,6 +469,8 @@ def step(
     )
     velocity_a = adapted.velocity
     qdot_adm = problem.admittance_qdot(params.motion, J, velocity_a)
+    speed_scale = problem.speed_limited_scale(params.motion, qdot_adm)
+    velocity_a, qdot_adm = speed_scale * velocity_a, speed_scale * qdot_adm
     scale = tank.energy_limited_scale(
         params.tank, energy, dt * jnp.sum(wrench * linalg.mm(J, qdot_adm))
     )
@@ -528,6 +534,7 @@ def step(
         power=jnp.where(finite, work / dt, 0.0),
         hand_wrench=wrench,
         energy_scale=scale,
+        speed_scale=speed_scale,
         oscillation_index=oscillation_index,
         intention=adapted.intention,
         mass=adapted.mass,

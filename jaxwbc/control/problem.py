@@ -73,6 +73,30 @@ def admittance_qdot(params: MotionParams, J: jax.Array, velocity: jax.Array) -> 
     return scale * linalg.mm(kinematics.damped_pinv(J * scale[None, :]), velocity)
 
 
+def speed_max(params: MotionParams, dtype) -> jax.Array:
+    """(N_QDOT,) the box on |qdot|: wheels, then joints."""
+    return jnp.concatenate(
+        [jnp.broadcast_to(params.wheel_speed_max, (N_WHEELS,)), params.joint_speed_max]
+    ).astype(dtype)
+
+
+def speed_limited_scale(params: MotionParams, qdot_adm: jax.Array) -> jax.Array:
+    """s in (0, 1]: the largest scaling of qdot_adm that keeps it in the box.
+
+    Where a drive's bound binds, the controller scales the admittance velocity (and so
+    qdot_adm, linear in it) by s before the QP. Without it the box would clip the
+    binding drives alone: with the base at its top speed the wheels' difference, the
+    steering, is clipped away and the arm swings to steer in its place, pushing the
+    plank sideways. Scaled, the motion keeps its direction at a feasible speed, and the
+    admittance holds that speed as its own, so it does not wind up beyond what the
+    drives deliver. The admittance's kinetic energy 1/2 xd^T M xd becomes s^2 times
+    itself: the scaling only takes energy out of the virtual dynamics.
+    """
+    ratio = jnp.max(jnp.abs(qdot_adm) / speed_max(params, qdot_adm.dtype))
+    over = ratio > 1.0
+    return jnp.where(over, 1.0 / jnp.where(over, ratio, 1.0), 1.0).astype(qdot_adm.dtype)
+
+
 def assemble(
     params: MotionParams, rows: Rows, tank_normal, tank_lower, qdot_adm: jax.Array
 ) -> Problem:
@@ -87,16 +111,13 @@ def assemble(
             jnp.concatenate([tank_normal, jnp.zeros((k,), dtype)])[None, :],
         ]
     )
-    speed_max = jnp.concatenate(
-        [jnp.broadcast_to(params.wheel_speed_max, (N_WHEELS,)), params.joint_speed_max]
-    ).astype(dtype)
     return Problem(
         P=2 * jnp.concatenate([weight, jnp.asarray(rows.weight, dtype)]),
         q=jnp.concatenate([-2 * weight * qdot_adm, jnp.zeros((k,), dtype)]),
         A=A,
         lower=jnp.concatenate([rows.lower, tank_lower[None]]),
         upper=jnp.concatenate([rows.upper, inf[None]]),
-        box=jnp.concatenate([speed_max, jnp.full((k,), inf)]),
+        box=jnp.concatenate([speed_max(params, dtype), jnp.full((k,), inf)]),
     )
 
 

@@ -93,6 +93,7 @@ _INFO_DOC = {
     "tank_clipped": ("J", "energy cut off at T_max this step"),
     "power": ("W", "the port's measured power over the last period"),
     "energy_scale": ("", "the tank's scaling of the admittance velocity, in [0, 1]"),
+    "speed_scale": ("", "the speed box's scaling of the admittance velocity, in (0, 1]"),
     "oscillation_index": ("N", "RMS of the sensed force above 5 Hz, 0.5 s window"),
     "intention": ("", "+1 accelerating, -1 decelerating, per task axis"),
     "mass": ("kg, kg m^2", "per task axis"),
