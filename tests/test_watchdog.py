@@ -77,6 +77,32 @@ def test_watchdog_config_errors_name_the_field():
     assert faults_lib.parse("comm-loss@1.5+0.25") == faults_lib.Fault("comm-loss", 1.5, 0.25)
 
 
+def test_a_stall_the_deadline_rule_passes_does_not_make_a_sensor_stale():
+    """At 500 Hz a stall of the machine ages every sample by its length. The deadline
+    rule lets a stall of fewer than `STALL_PERIODS` periods pass, and so do the sensor
+    ages, derived from a robot whose samples are at most 1 ms old (3x that would be
+    3 ms); a frozen sensor, older than that, trips."""
+    period = 0.002
+    stall = watchdog_lib.STALL_PERIODS * period
+    config = watchdog_lib.WatchdogConfig()
+    assert config.deadline_misses == watchdog_lib.STALL_PERIODS
+    for derived in (False, True):
+        watchdog = watchdog_lib.Watchdog(config, period)
+        if derived:
+            watchdog.derive_age_bounds(dict.fromkeys(("wrench", "joints", "base"), 1e-3), 3.0)
+        assert watchdog.age_bounds() == dict.fromkeys(("wrench", "joints", "base"), stall)
+        now = 10.0
+        watchdog.note_send(now - 0.9 * stall, True)
+        watchdog.note_cycle(missed=True, periods_lost=watchdog_lib.STALL_PERIODS - 2)
+        assert watchdog.check(now, _reading(5.0, now - 0.9 * stall)) == []
+        stale = [rule for rule, _ in watchdog.check(now, _reading(5.0, now - 1.1 * stall))]
+        assert stale == ["stale-wrench", "stale-joints", "stale-base"]
+    # a robot whose samples are older sets the bounds (3x its oldest)
+    watchdog = watchdog_lib.Watchdog(config, period)
+    watchdog.derive_age_bounds({"wrench": 0.002, "joints": 0.01, "base": 0.05}, 3.0)
+    assert watchdog.age_bounds() == pytest.approx({"wrench": stall, "joints": 0.03, "base": 0.15})
+
+
 def test_oscillation_rule_times_the_stretch_above_the_limit():
     config = watchdog_lib.WatchdogConfig()
     watchdog = watchdog_lib.Watchdog(config, PERIOD)

@@ -63,13 +63,22 @@ RULES = (
 )  # fmt: skip
 
 
+STALL_PERIODS = 10
+"""A stall of the machine shorter than this many control periods is not a fault: a
+non-real-time kernel stalls a process by 5-15 ms now and then (measured on the simulated
+robot, docs/robot.md), and every sample the loop reads, every command the drives wait
+for, ages by the stall alike. It is the default of the deadline rule, of the drives'
+acknowledgement and the least default sensor-age bound; a longer stall, or a loop that
+cannot hold its rate, trips."""
+
+
 @dataclasses.dataclass(frozen=True)
 class WatchdogConfig:
     """Thresholds of the rules (seconds unless said). `None` bounds are set from the period."""
 
-    # default: 3 control periods, or, in a `RealTimeLoop`, 3 times the oldest sample its
-    # warm-up saw (the pace the robot keeps), whichever is longer. A MiR pose at 10-20 Hz
-    # needs ~0.15 s: set `base_max_age` for the installation.
+    # default: `STALL_PERIODS` control periods, or, in a `RealTimeLoop`, 3 times the
+    # oldest sample its warm-up saw (the pace the robot keeps), whichever is longer. A
+    # MiR pose at 10-20 Hz needs ~0.15 s: set `base_max_age` for the installation.
     wrench_max_age: float | None = None
     joints_max_age: float | None = None
     base_max_age: float | None = None
@@ -79,13 +88,9 @@ class WatchdogConfig:
     grip_force_to: float = 2.0  # N
     grip_window: float = 0.25  # s: a person slowing to a stop takes longer than this
     grip_filter: float = 0.05  # s: time constant of the low-pass on |F|
-    command_ack_max_age: float | None = None  # default: 10 control periods
+    command_ack_max_age: float | None = None  # default: STALL_PERIODS control periods
     comm_timeout: float | None = None  # default: 5 control periods
-    # 10 periods, the command-ack bound: a stall shorter than the drives may go without a
-    # new command is not a fault of the loop (a non-real-time kernel stalls a process by
-    # 5-15 ms now and then: measured on the simulated robot, docs/robot.md); a longer one, or a
-    # loop that cannot hold its rate, trips
-    deadline_misses: int = 10
+    deadline_misses: int = STALL_PERIODS
     controller_faults: int = 3
     oscillation_limit: float = oscillation.DETECTION_THRESHOLD  # N
     oscillation_duration: float = oscillation.SUSTAINED_SECONDS
@@ -114,10 +119,10 @@ class WatchdogConfig:
 
     def resolved(self, period: float) -> WatchdogConfig:
         """The config with every `None` bound set from the control period."""
+        stall = STALL_PERIODS * period
         defaults = {
-            "wrench_max_age": 3 * period, "joints_max_age": 3 * period,
-            "base_max_age": 3 * period, "command_ack_max_age": 10 * period,
-            "comm_timeout": 5 * period,
+            "wrench_max_age": stall, "joints_max_age": stall, "base_max_age": stall,
+            "command_ack_max_age": stall, "comm_timeout": 5 * period,
         }  # fmt: skip
         return dataclasses.replace(
             self, **{k: v for k, v in defaults.items() if getattr(self, k) is None}
@@ -149,9 +154,10 @@ class Watchdog:
 
     def derive_age_bounds(self, ages: dict[str, float], margin: float) -> None:
         """Set the sensor-age bounds the config left at `None` to `margin` times the
-        oldest sample seen per sensor (`ages`, s), and never below 3 periods."""
+        oldest sample seen per sensor (`ages`, s), and never below `STALL_PERIODS`."""
+        stall = STALL_PERIODS * self._period
         derived = {
-            f"{sensor}_max_age": max(3 * self._period, margin * ages[sensor])
+            f"{sensor}_max_age": max(stall, margin * ages[sensor])
             for sensor in SENSORS
             if getattr(self._given, f"{sensor}_max_age") is None
         }
