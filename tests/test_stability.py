@@ -319,6 +319,28 @@ def test_after_the_impulse_the_variable_admittance_stops_the_load_sooner():
     assert variable < 0.9 * fixed
 
 
+def test_under_the_collaborative_speed_box_the_shuttle_does_not_ring():
+    """`jaxwbc run`'s default profile lowers the wheels' box to 0.6 m/s, below the
+    shuttle operator's pace: the box binds on every leg. Scaled into the box along its
+    direction (`problem.speed_limited_scale`) the motion keeps its steering and the
+    oscillation index stays below its threshold throughout; clipped drive by drive, the
+    arm steered instead and the same rollout rang (index 5.9 N, 0.79 s above 3 N here;
+    17.6 N, 3.5 s on MJX)."""
+    from jaxwbc.control.oscillation import DETECTION_THRESHOLD
+    from jaxwbc.deploy.speed_profile import PROFILES
+    from jaxwbc.sim import scenario as scenario_lib
+    from jaxwbc.sim.loop import rollout
+
+    robot = jaxwbc.Robot.mir100_ur10e()
+    params = PROFILES["collaborative"].params(PARAMS, robot)
+    scenario = scenario_lib.load("shuttle")
+    metrics, log = jax.jit(lambda p: rollout(scenario, p))(params)
+    box = float(params.motion.wheel_speed_max)
+    assert np.abs(np.asarray(log.qdot)[:, :2]).max() >= 0.999 * box  # it binds
+    assert float(metrics.oscillation_time) == 0.0
+    assert float(metrics.oscillation_index_max) < DETECTION_THRESHOLD
+
+
 def test_the_shipped_parameter_files_are_the_presets_they_stand_for():
     from pathlib import Path
 
