@@ -80,6 +80,8 @@ def test_corridor_is_the_papers_experiment():
         ),
         ("[start]\nbase_pose = [0, 0]\n[operator]\nwaypoints = [[1, 0]]", "start.base_pose"),
         ("duration = 5", "operator"),
+        ("sensor_delay = 0.003\n[operator]\nwaypoints = [[1, 0]]", "sensor_delay"),
+        ("sensor_delay = -0.002\n[operator]\nwaypoints = [[1, 0]]", "sensor_delay"),
     ],
 )
 def test_bad_scenario_raises_config_error_naming_the_key(text, key):
@@ -193,6 +195,21 @@ def test_metrics_agree_with_the_log(corridor):
     assert float(metrics.tank_min[0]) <= float(log.tank_energy[0].min()) + 1e-12
     distance = np.where(np.asarray(scenario.obstacle_mask), np.asarray(log.distance[0]), np.inf)
     assert float(metrics.distance_min[0]) <= distance.min() + 1e-12
+
+
+def test_a_delayed_scenario_gives_the_controller_the_reading_of_n_periods_ago():
+    """`sensor_delay`: the controller reads what the sensor saw 3 periods ago (on the
+    kinematic plant the wrench's force is the hand's, logged at its own time), the robot's
+    rest before the start until then; the operator and the plant live in the present."""
+    n = 3
+    scenario = scenario_lib.builtin("straight").replace(duration=1.6, log_every=1)
+    delayed = scenario.replace(sensor_delay=n * scenario.dt)
+    assert delayed.sensor_delay_steps == n
+    _, log = jax.jit(loop.rollout)(delayed, jaxwbc.Params.default())
+    force, read = np.asarray(log.hand_force), np.asarray(log.wrench)[:, :3]
+    assert np.abs(force).max() > 1.0  # the operator pulls within the run
+    np.testing.assert_allclose(read[n:], force[:-n], rtol=0, atol=1e-12)
+    assert np.all(read[:n] == 0.0)
 
 
 # --- vmap over parameters ------------------------------------------------------------------

@@ -66,17 +66,32 @@ class Carry(NamedTuple):
     operator_state: operator_lib.OperatorState  # what the goal-directed operator remembers
     start: jax.Array  # (3,) the far end's initial position (the path's start)
     sample: Log  # the last step's sample
+    # the readings not yet delivered, oldest first: (sensor_delay_steps, ...) each of
+    # wrench, base_pose, q_arm
+    in_transit: tuple[jax.Array, jax.Array, jax.Array]
 
 
-def _observation(scenario: Scenario, sense, wrench, time) -> controller.Observation:
+def _observation(scenario: Scenario, reading, time) -> controller.Observation:
+    wrench, base_pose, q_arm = reading
     return controller.Observation(
         wrench=wrench,
-        base_pose=sense.base_pose,
-        q_arm=sense.q_arm,
+        base_pose=base_pose,
+        q_arm=q_arm,
         obstacles=scenario.obstacles,
         obstacle_velocities=jnp.zeros_like(scenario.obstacles),
         obstacle_mask=scenario.obstacle_mask,
         time=time,
+    )
+
+
+def _deliver(in_transit, reading):
+    """(the reading `sensor_delay_steps` periods old, what is still in transit): the
+    controller of a delayed scenario gets the oldest reading and this one joins the end."""
+    if in_transit[0].shape[0] == 0:
+        return reading, in_transit
+    oldest = tuple(line[0] for line in in_transit)
+    return oldest, tuple(
+        jnp.concatenate([line[1:], new[None]]) for line, new in zip(in_transit, reading)
     )
 
 
@@ -98,8 +113,11 @@ def start(scenario: Scenario, params, plant: Plant, key=None, robot: Robot | Non
     zero = jnp.zeros((), dtype)
     time = jnp.zeros((), dtype)
     wrench = plant.wrench(state, sense, jnp.zeros((3,), dtype))
-    obs = _observation(scenario, sense, wrench, time)
+    reading = (wrench, sense.base_pose, sense.q_arm)
+    obs = _observation(scenario, reading, time)
     ctrl = controller.init(params, robot, obs)
+    delay = scenario.sensor_delay_steps  # the robot at rest before t = 0: these readings
+    in_transit = tuple(jnp.broadcast_to(x, (delay, *x.shape)) for x in reading)
     k = scenario.obstacles.shape[0]
     accumulators = metrics_lib.initial(sense, operator.waypoints.shape[0], ctrl.tank_energy)
     sample = Log(
@@ -129,6 +147,7 @@ def start(scenario: Scenario, params, plant: Plant, key=None, robot: Robot | Non
         operator_state=operator_lib.initial_state(operator, sense.p_end),
         start=sense.p_end,
         sample=sample,
+        in_transit=in_transit,
     )
 
 
@@ -142,7 +161,8 @@ def _control_step(scenario: Scenario, params, plant: Plant, robot: Robot, carry:
         sense.p_end, sense.v_end, dt,
     )  # fmt: skip
     wrench = plant.wrench(carry.plant, sense, force)
-    obs = _observation(scenario, sense, wrench, time)
+    reading, in_transit = _deliver(carry.in_transit, (wrench, sense.base_pose, sense.q_arm))
+    obs = _observation(scenario, reading, time)
     command, ctrl, info = controller.step(params, robot, carry.controller, obs, dt)
     state = plant.step(carry.plant, command, force, dt)
 
@@ -174,7 +194,7 @@ def _control_step(scenario: Scenario, params, plant: Plant, robot: Robot, carry:
         p_end=sense.p_end,
         p_ref=p_ref,
         hand_force=force,
-        wrench=wrench,
+        wrench=reading[0],
         tank_energy=info.tank_energy,
         mass=info.mass,
         damping=info.damping,
@@ -185,7 +205,7 @@ def _control_step(scenario: Scenario, params, plant: Plant, robot: Robot, carry:
     )
     return carry._replace(
         plant=state, controller=ctrl, accumulators=accumulators, step=carry.step + 1,
-        operator_state=operator_state, sample=sample,
+        operator_state=operator_state, sample=sample, in_transit=in_transit,
     )  # fmt: skip
 
 

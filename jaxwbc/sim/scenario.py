@@ -11,6 +11,8 @@ File format (every key optional unless marked; units SI):
     duration = 26.0          # s, rounded up to a whole number of log intervals
     dt = 0.002               # s, control period (physics substeps: dt / 0.002)
     log_every = 10           # control steps per logged sample
+    sensor_delay = 0.0       # s, whole control periods: the age of every reading the
+                             # controller gets (the operator and the metrics see now)
     [start]
     base_pose = [0, 0, 0]    # x, y, theta of the wheel-axis mid-point
     q_arm = [...]            # 6 joint angles; default Robot.q_home (plank forward)
@@ -60,7 +62,12 @@ BUILTIN = ("corridor", "obstacle", "outreach", "straight", "shuttle", "impulse",
 MAX_OBSTACLES = 4
 PHYSICS_TIMESTEP = 0.002  # s: the shipped model's timestep
 
-_TOP_KEYS = {"name", "duration", "dt", "log_every", "start", "operator", "randomise", "obstacles"}
+_TOP_KEYS = {
+    "name", "duration", "dt", "log_every", "sensor_delay", "start", "operator", "randomise",
+    "obstacles",
+}  # fmt: skip
+MAX_SENSOR_DELAY = 0.05
+"""s: the oldest reading a scenario may give the controller (25 periods at 2 ms)."""
 _START_KEYS = {"base_pose", "q_arm"}
 _OPERATOR_KEYS = {
     "model", "waypoints", "pauses", "speed", "start_delay", "stiffness", "damping",
@@ -91,6 +98,8 @@ class Scenario:
         dt: static control period, s.
         n_steps: static number of control steps (a multiple of log_every).
         log_every: static control steps per logged sample.
+        sensor_delay_steps: static control periods by which every reading the controller
+            gets is old (a real robot's F/T and joint streams arrive milliseconds late).
     """
 
     base_pose: jax.Array
@@ -105,6 +114,7 @@ class Scenario:
     dt: float = static_field(0.002)
     n_steps: int = static_field(1000)
     log_every: int = static_field(10)
+    sensor_delay_steps: int = static_field(0)
 
     @property
     def duration(self) -> float:
@@ -115,13 +125,25 @@ class Scenario:
         return self.n_steps // self.log_every
 
     def replace(self, **changes) -> Scenario:
-        """A copy with fields changed; `duration=` sets n_steps (rounded up)."""
+        """A copy with fields changed; `duration=` sets n_steps (rounded up) and
+        `sensor_delay=` (s) sensor_delay_steps."""
+        if "sensor_delay" in changes:
+            dt = changes.get("dt", self.dt)
+            changes["sensor_delay_steps"] = _delay_steps(changes.pop("sensor_delay"), dt)
         if "duration" in changes:
             duration = changes.pop("duration")
             dt = changes.get("dt", self.dt)
             log_every = changes.get("log_every", self.log_every)
             changes["n_steps"] = _steps(duration, dt, log_every, "duration")
         return dataclasses.replace(self, **changes)
+
+
+def _delay_steps(delay, dt) -> int:
+    steps = round(delay / dt)
+    if not (0.0 <= delay <= MAX_SENSOR_DELAY) or abs(steps * dt - delay) > 1e-9:
+        raise ConfigError("sensor_delay", delay, f"must be a whole number of control periods "
+                          f"(dt = {dt} s) in [0, {MAX_SENSOR_DELAY}] s")  # fmt: skip
+    return steps
 
 
 def _steps(duration, dt, log_every, field) -> int:
@@ -145,6 +167,7 @@ def from_dict(data: dict, dtype=None, source: str = "scenario") -> Scenario:
     log_every = top.integer("log_every", 10, ge=1)
     duration = top.number("duration", 10.0, gt=0.0, le=600.0)
     n_steps = _steps(duration, dt, log_every, "duration")
+    sensor_delay_steps = _delay_steps(top.number("sensor_delay", 0.0), dt)
 
     start = top.table("start", _START_KEYS)
     base_pose = start.array("base_pose", [0.0, 0.0, 0.0], (3,))
@@ -244,6 +267,7 @@ def from_dict(data: dict, dtype=None, source: str = "scenario") -> Scenario:
         dt=dt,
         n_steps=n_steps,
         log_every=log_every,
+        sensor_delay_steps=sensor_delay_steps,
     )
 
 
