@@ -91,7 +91,8 @@ def _deliver(in_transit, reading):
         return reading, in_transit
     oldest = tuple(line[0] for line in in_transit)
     return oldest, tuple(
-        jnp.concatenate([line[1:], new[None]]) for line, new in zip(in_transit, reading)
+        jnp.concatenate([line[1:], new[None]])
+        for line, new in zip(in_transit, reading, strict=True)
     )
 
 
