@@ -99,3 +99,17 @@ def test_evaluate_writes_pairs_and_a_report_that_agree(tmp_path):
     assert report["straight"]["effort_impulse"]["n"] == 4
     assert (tmp_path / "out" / "report.md").read_text().count("| effort_impulse |") == 1
     assert (tmp_path / "out" / "figures" / "straight.png").stat().st_size > 0
+
+
+def test_a_spec_delays_its_scenarios_readings_in_whole_periods(tmp_path):
+    """`sensor_delay` in a [[scenarios]] table reaches the scenario as control periods;
+    one that is not a whole number of them is refused, naming the field and the value."""
+    spec_file = tmp_path / "spec.toml"
+    spec_file.write_text('[[scenarios]]\nname = "stress"\nsensor_delay = 0.004\n')
+    (entry,) = evaluate_lib.load_spec(spec_file)["scenarios"]
+    assert evaluate_lib._scenario(entry).sensor_delay_steps == 2  # dt = 2 ms
+    spec_file.write_text('[[scenarios]]\nname = "stress"\nsensor_delay = 0.005\n')
+    (entry,) = evaluate_lib.load_spec(spec_file)["scenarios"]
+    with pytest.raises(jaxwbc.ConfigError) as error:
+        evaluate_lib._scenario(entry)
+    assert error.value.field == "sensor_delay" and error.value.value == 0.005

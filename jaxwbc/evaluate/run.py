@@ -33,6 +33,8 @@ Spec (TOML; every key optional):
     name = "corridor"           # built-in name or scenario file
     operator = "goal_directed"  # optional: override the scenario's operator model
     duration = 30.0             # optional: override its duration (s)
+    sensor_delay = 0.004        # optional: the age of every reading the controller gets
+                                # (s, whole control periods; a robot's sensor latency)
 """
 
 from __future__ import annotations
@@ -69,7 +71,7 @@ name = "impulse"
 """
 DEFAULT_SEGMENTS = (0.125, 0.25, 0.5, 1.0, 2.0, 4.0)  # m: the benefit-vs-duration figure
 _TOP_KEYS = {"preset", "plant", "draws", "seed", "resamples", "scenarios", "segment_lengths"}
-_SCENARIO_KEYS = {"name", "operator", "duration"}
+_SCENARIO_KEYS = {"name", "operator", "duration", "sensor_delay"}
 
 
 def load_spec(path: str | Path | None) -> dict:
@@ -94,6 +96,7 @@ def load_spec(path: str | Path | None) -> dict:
             "name": table.string("name", None),
             "operator": table.choice("operator", None, (None, *operator_lib.MODELS)),
             "duration": table.optional_number("duration", gt=0),
+            "sensor_delay": table.optional_number("sensor_delay", ge=0),
         })  # fmt: skip
     return {
         "preset": top.choice("preset", "default", PRESETS),
@@ -139,6 +142,8 @@ def _scenario(entry: dict):
         scenario = scenario.replace(operator_model=entry["operator"])
     if entry["duration"] is not None:
         scenario = scenario.replace(duration=entry["duration"])
+    if entry.get("sensor_delay") is not None:
+        scenario = scenario.replace(sensor_delay=entry["sensor_delay"])
     return scenario
 
 
