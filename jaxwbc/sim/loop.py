@@ -117,7 +117,8 @@ def start(scenario: Scenario, params, plant: Plant, key=None, robot: Robot | Non
     reading = (wrench, sense.base_pose, sense.q_arm)
     obs = _observation(scenario, reading, time)
     ctrl = controller.init(params, robot, obs)
-    delay = scenario.sensor_delay_steps  # the robot at rest before t = 0: these readings
+    # at rest before t = 0, the robot read then what it reads at t = 0
+    delay = scenario.sensor_delay_steps
     in_transit = tuple(jnp.broadcast_to(x, (delay, *x.shape)) for x in reading)
     k = scenario.obstacles.shape[0]
     accumulators = metrics_lib.initial(sense, operator.waypoints.shape[0], ctrl.tank_energy)
