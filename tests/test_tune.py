@@ -389,7 +389,8 @@ def test_the_best_sweep_setting_is_the_one_of_least_tuning_loss(swept):
     ("change", "theirs", "ours"),
     [({"duration": 2.0}, "for 1.2 s", "for 2 s"),
      ({"scenario": "shuttle"}, "'straight'", "'shuttle'"),
-     ({"plant": "mjx"}, "kinematic plant", "mjx plant")],
+     ({"plant": "mjx"}, "kinematic plant", "mjx plant"),
+     ({"sensor_delay": 0.004}, "kinematic plant", "kinematic plant with readings 4 ms old")],
 )  # fmt: skip
 def test_a_sweep_of_other_runs_is_refused_naming_both(swept, change, theirs, ours):
     spec = tune_lib.from_dict({"scenario": "straight", "duration": SPEC.duration} | change)
@@ -398,6 +399,18 @@ def test_a_sweep_of_other_runs_is_refused_naming_both(swept, change, theirs, our
     message = str(raised.value)
     assert "\n" not in message
     assert message.index(theirs) < message.index("the tuning spec runs") < message.index(ours)
+
+
+def test_a_tuning_with_late_readings_simulates_them_and_names_a_bad_delay():
+    """`sensor_delay` reaches the tuning's and its evaluation's scenario as whole control
+    periods; a delay that is not one is refused, naming the key."""
+    spec = tune_lib.from_dict({"scenario": "straight", "sensor_delay": 0.004})
+    scenario, _ = tune_lib._scenario_and_plants(spec)
+    assert scenario.sensor_delay_steps == 2
+    spec = tune_lib.from_dict({"scenario": "straight", "sensor_delay": 0.003})
+    with pytest.raises(ConfigError) as raised:
+        tune_lib._scenario_and_plants(spec)
+    assert raised.value.field == "sensor_delay"
 
 
 def test_the_guard_restarts_a_diverging_start_from_its_best_point_then_drops_it():

@@ -35,6 +35,8 @@ Spec (TOML), every key optional but `tune`:
     plant = "kinematic"        # "mjx", or a list: ["kinematic", "mjx"] runs every draw
                                # on each, and the robust loss spans all their runs
     duration = 6.0             # s: override the scenario's duration
+    sensor_delay = 0.0         # s, whole control periods: every reading that old (tune
+                               # for a robot whose F/T and joint streams arrive late)
     tune = ["alpha_a", "alpha_d", "beta", "eta"]   # names of COORDINATES
     steps = 30
     learning_rate = 0.05       # in the unconstrained coordinates z (peak of the schedule)
@@ -96,7 +98,8 @@ from jaxwbc import files, params_file, provenance, tables
 from jaxwbc.errors import ConfigError
 from jaxwbc.sim.plant import DEFAULT_PLANT
 
-_KEYS = {"scenario", "plant", "duration", "tune", "steps", "learning_rate", "optimizer",
+_KEYS = {"scenario", "plant", "duration", "sensor_delay", "tune", "steps", "learning_rate",
+         "optimizer",
          "randomisations", "held_out", "seed", "weights", "loss", "population", "start",
          "evaluation_draws", "clip_norm", "schedule", "divergence", "restarts",
          "selection_draws", "method", "budget"}  # fmt: skip
@@ -163,6 +166,7 @@ class TuneSpec:
     scenario: str = "straight"
     plants: tuple[str, ...] = (DEFAULT_PLANT,)  # every draw runs on each
     duration: float | None = 6.0
+    sensor_delay: float = 0.0  # s: the age of every reading (`Scenario.replace`)
     tune: tuple[str, ...] = ("alpha_a", "alpha_d", "beta", "eta")
     steps: int = 30
     learning_rate: float = 0.05
@@ -235,6 +239,7 @@ def from_dict(data: dict, source: str = "tuning spec") -> TuneSpec:
         scenario=top.string("scenario", TuneSpec.scenario),
         plants=_plants(top.get("plant", DEFAULT_PLANT), PLANTS),
         duration=None if duration is None else top.number("duration", duration, gt=0),
+        sensor_delay=top.number("sensor_delay", 0.0, ge=0),
         tune=tuple(raw),
         steps=top.integer("steps", TuneSpec.steps, ge=1),
         learning_rate=top.number("learning_rate", TuneSpec.learning_rate, gt=0),
@@ -477,6 +482,8 @@ def _scenario_and_plants(spec: TuneSpec):
     scenario = scenario_lib.load(spec.scenario)
     if spec.duration is not None:
         scenario = scenario.replace(duration=spec.duration)
+    if spec.sensor_delay:
+        scenario = scenario.replace(sensor_delay=spec.sensor_delay)
     return scenario, [make_plant(name) for name in spec.plants]
 
 
@@ -779,7 +786,7 @@ def best_sweep(spec: TuneSpec, sweep: str | Path):
     text = files.read_text(folder / "spec.json", "sweep spec (is --sweep a sweep directory?)")
     swept = sweep_spec_lib.Spec.from_json(text)
     theirs = _runs(swept.scenario, swept.duration, swept.plant)
-    ours = _runs(spec.scenario, spec.duration, spec.plants)
+    ours = _runs(spec.scenario, spec.duration, spec.plants, spec.sensor_delay)
     if theirs != ours:
         raise ConfigError(
             "--sweep",
@@ -807,9 +814,14 @@ def _duration(scenario: str, duration: float | None) -> float:
     return float(scenario_lib.load(scenario).duration if duration is None else duration)
 
 
-def _runs(scenario: str, duration: float | None, plant: str | tuple[str, ...]) -> str:
-    """What a spec simulates, in words: the scenario, its duration (s), the plant(s)."""
-    return f"scenario {scenario!r} for {_duration(scenario, duration):g} s on the {_runs_on(plant)}"
+def _runs(
+    scenario: str, duration: float | None, plant: str | tuple[str, ...], sensor_delay=0.0
+) -> str:
+    """What a spec simulates, in words: the scenario, its duration (s), the plant(s), the
+    readings' delay (a sweep's are present)."""
+    delay = f" with readings {1e3 * sensor_delay:g} ms old" if sensor_delay else ""
+    return (f"scenario {scenario!r} for {_duration(scenario, duration):g} s on the "
+            f"{_runs_on(plant)}{delay}")  # fmt: skip
 
 
 def _runs_on(plant: str | tuple[str, ...] | list[str]) -> str:
@@ -856,7 +868,8 @@ def _evaluation(spec: TuneSpec, out: Path, candidates: dict) -> dict:
             "preset": "default", "plant": plant, "draws": spec.evaluation_draws,
             "seed": spec.seed + 1_000_003,  # never the training draws' stream
             "resamples": 2000,
-            "scenarios": [{"name": spec.scenario, "operator": None, "duration": spec.duration}],
+            "scenarios": [{"name": spec.scenario, "operator": None, "duration": spec.duration,
+                           "sensor_delay": spec.sensor_delay}],
         }  # fmt: skip
         folder = out / "evaluation" / (plant if len(spec.plants) > 1 else "")
         report = evaluate_lib.evaluate_controllers(evaluation, folder, named)
