@@ -277,15 +277,16 @@ def test_joint_limits_hold():
     assert q[:, 1].max() >= q_max[1] - 0.01 or q[:, 2].min() <= q_min[2] + 0.01
 
 
+# every barrier off and a full tank: the QP is left with its cost and its speed box
+UNCONSTRAINED = PARAMS.replace(
+    enable_safety=False, enable_inner_cylinder=False, enable_outer_cylinder=False,
+    enable_joint_limits=False, tank_energy_init=jnp.asarray(1e6),
+    tank_energy_max=jnp.asarray(1e6),
+)  # fmt: skip
+
+
 def test_with_every_barrier_off_and_a_full_tank_the_qp_does_nothing():
-    params = PARAMS.replace(
-        enable_safety=False,
-        enable_inner_cylinder=False,
-        enable_outer_cylinder=False,
-        enable_joint_limits=False,
-        tank_energy_init=jnp.asarray(1e6),
-        tank_energy_max=jnp.asarray(1e6),
-    )
+    params = UNCONSTRAINED
     rng = np.random.default_rng(11)
     for _ in range(5):
         base = jnp.asarray(rng.uniform(-1, 1, 3))
@@ -309,11 +310,7 @@ def test_a_binding_speed_bound_slows_the_motion_along_its_own_direction():
     a whole into the box, so the steering survives (clipping the binding wheel alone
     would cut it), and the admittance keeps the scaled velocity: its kinetic energy
     1/2 xd^T M xd can only fall (the passivity of the scaling)."""
-    free = PARAMS.replace(
-        enable_safety=False, enable_inner_cylinder=False, enable_outer_cylinder=False,
-        enable_joint_limits=False, tank_energy_init=jnp.asarray(1e6),
-        tank_energy_max=jnp.asarray(1e6),
-    )  # fmt: skip
+    free = UNCONSTRAINED
     bound = free.replace(wheel_speed_max=jnp.asarray(3.0))
     base, q_arm = jnp.zeros(3), ROBOT.q_home
     obs = jaxwbc.Observation.create([10.0, 0, 0, 0, 0, 2.0], base, q_arm, dtype=jnp.float64)

@@ -137,14 +137,10 @@ def controllers(preset: str, params_files=(), dtype=None) -> dict:
 def _scenario(entry: dict):
     from jaxwbc.sim import scenario as scenario_lib
 
-    scenario = scenario_lib.load(entry["name"])
-    if entry["operator"] is not None:
-        scenario = scenario.replace(operator_model=entry["operator"])
-    if entry["duration"] is not None:
-        scenario = scenario.replace(duration=entry["duration"])
-    if entry.get("sensor_delay") is not None:
-        scenario = scenario.replace(sensor_delay=entry["sensor_delay"])
-    return scenario
+    return scenario_lib.load(
+        entry["name"], operator_model=entry["operator"], duration=entry["duration"],
+        sensor_delay=entry.get("sensor_delay"),
+    )  # fmt: skip
 
 
 def simulate(scenario, plant, named_params: dict, keys, devices=None):

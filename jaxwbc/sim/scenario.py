@@ -276,14 +276,19 @@ def loads(text: str, dtype=None, source: str = "scenario") -> Scenario:
     return from_dict(files.parse_toml(text, source), dtype, source)
 
 
-def load(path_or_name: str | Path, dtype=None) -> Scenario:
-    """A scenario from a TOML file, or a built-in one by name (see `BUILTIN`)."""
+def load(path_or_name: str | Path, dtype=None, **overrides) -> Scenario:
+    """A scenario from a TOML file, or a built-in one by name (see `BUILTIN`), with the
+    `overrides` a spec gives that are not None (`Scenario.replace`'s keywords:
+    `duration`, `sensor_delay`, `operator_model`)."""
     if str(path_or_name) in BUILTIN:
-        return builtin(str(path_or_name), dtype)
-    path = Path(path_or_name)
-    if not path.exists():
-        raise ConfigError("scenario", str(path_or_name), f"no such file, nor one of {BUILTIN}")
-    return loads(files.read_text(path, "scenario file"), dtype, str(path))
+        scenario = builtin(str(path_or_name), dtype)
+    else:
+        path = Path(path_or_name)
+        if not path.exists():
+            raise ConfigError("scenario", str(path_or_name), f"no such file, nor one of {BUILTIN}")
+        scenario = loads(files.read_text(path, "scenario file"), dtype, str(path))
+    changes = {key: value for key, value in overrides.items() if value is not None}
+    return scenario.replace(**changes) if changes else scenario
 
 
 def builtin_text(name: str) -> str:

@@ -84,9 +84,7 @@ def _cached_evaluator(scenario_name, plant_name, duration, randomisations, devic
     from jaxwbc.sim.loop import rollout
     from jaxwbc.sim.plant import make_plant
 
-    scenario = scenario_lib.load(scenario_name)
-    if duration is not None:
-        scenario = scenario.replace(duration=duration)
+    scenario = scenario_lib.load(scenario_name, duration=duration)
     plant = make_plant(plant_name)
 
     def one(params, keys):

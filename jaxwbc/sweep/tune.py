@@ -479,11 +479,9 @@ def _scenario_and_plants(spec: TuneSpec):
     from jaxwbc.sim import scenario as scenario_lib
     from jaxwbc.sim.plant import make_plant
 
-    scenario = scenario_lib.load(spec.scenario)
-    if spec.duration is not None:
-        scenario = scenario.replace(duration=spec.duration)
-    if spec.sensor_delay:
-        scenario = scenario.replace(sensor_delay=spec.sensor_delay)
+    scenario = scenario_lib.load(
+        spec.scenario, duration=spec.duration, sensor_delay=spec.sensor_delay
+    )
     return scenario, [make_plant(name) for name in spec.plants]
 
 
