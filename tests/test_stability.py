@@ -91,13 +91,15 @@ _force = st.floats(-80.0, 80.0)
     smoothing=st.sampled_from([0.0, 0.02, 0.1]),
     dt=st.sampled_from([0.0005, 0.002, 0.01]),
     adaptation=st.sampled_from(["per_axis", "vector"]),
+    load_mass=st.sampled_from([0.0, 2.0, 5.0, 50.0]),
 )
 def test_every_step_of_the_admittance_is_passive(
     velocity, force, mass_fraction, damping_fraction, alpha_a, alpha_d, beta, eta, smoothing,
-    dt, adaptation,
+    dt, adaptation, load_mass,
 ):  # fmt: skip
     """S_{k+1} - S_k <= F (x_{k+1} - x_k) per axis, S = 1/2 M xd^2, against an RK4
-    reference of the step, for any previous M and D within the clamps."""
+    reference of the step, for any previous M and D within the clamps and any held load
+    (whose mass raises the floor the law's mass moves towards)."""
     law = PARAMS.replace(
         alpha_a=alpha_a, alpha_d=alpha_d, beta=beta, eta=eta, smoothing=smoothing,
         adaptation=adaptation,
@@ -106,7 +108,8 @@ def test_every_step_of_the_admittance_is_passive(
     mass = lerp(law.mass_min, law.mass_max, mass_fraction)
     damping = lerp(law.damping_min, law.damping_max, damping_fraction)
     velocity, force = jnp.asarray(velocity), jnp.asarray(force)
-    step = admittance.advance(law, mass, damping, velocity, force, dt)
+    floor = admittance.mass_floor(law, load_mass)
+    step = admittance.advance(law, mass, damping, velocity, force, dt, floor=floor)
     v_ref, dx = _exact_step(mass, step.damping, velocity, force, dt)
     np.testing.assert_allclose(step.velocity, v_ref, rtol=1e-9, atol=1e-12)
     stored = admittance.storage(step.mass, step.velocity) - admittance.storage(mass, velocity)
@@ -115,6 +118,27 @@ def test_every_step_of_the_admittance_is_passive(
     # and the damping stays within its clamps, the mass within its own
     assert np.all((step.damping >= law.damping_min) & (step.damping <= law.damping_max))
     assert np.all((step.mass >= law.mass_min - 1e-12) & (step.mass <= law.mass_max + 1e-12))
+    # a mass below the floor only rises towards it (the lag), one above never drops below
+    assert np.all(step.mass >= np.minimum(mass, floor) - 1e-12)
+
+
+def test_the_linear_mass_floor_is_the_loads_share_up_to_the_nominal_mass():
+    """With the plank (5 kg) the linear axes' floor is 0.7 x 5 = 3.5 kg; a load heavier
+    than M_f / 0.7 lifts it only to M_f; no load leaves `mass_min`; the angular axes keep
+    theirs. A hard push from rest, which drives the accelerating law to its lowest mass,
+    then meets that floor."""
+    law = PARAMS.admittance
+    mass_min, mass_f = np.asarray(law.mass_min), np.asarray(law.mass_default)
+    for load, linear in ((0.0, mass_min[:3]), (5.0, np.full(3, 0.7 * 5.0)), (50.0, mass_f[:3])):
+        floor = np.asarray(admittance.mass_floor(law, load))
+        np.testing.assert_allclose(floor[:3], linear, rtol=1e-12)
+        np.testing.assert_allclose(floor[3:], mass_min[3:], rtol=0)
+    floor = admittance.mass_floor(law, 5.0)
+    push = jnp.asarray([200.0, 200.0, 200.0, 500.0, 500.0, 500.0])
+    adapted = admittance.adapt(law, jnp.zeros(6), push, floor)
+    np.testing.assert_allclose(adapted.mass, floor, rtol=1e-12)
+    assert np.all(np.asarray(admittance.adapt(law, jnp.zeros(6), push).mass) == mass_min)
+    assert float(jaxwbc.Params.paper().admittance.load_mass_floor) == 0.0
 
 
 @settings(max_examples=60, deadline=None)
@@ -171,10 +195,13 @@ def test_the_operators_that_cycled_now_need_less_effort_than_with_the_fixed_admi
 # --- the real port: the plank's inertia in the reading ---------------------------------
 
 
-def _at_rest(params, seconds=2.0, dt=0.002, push=None):
+def _at_rest(params, seconds=2.0, dt=0.002, push=None, delay=0):
     """The controller on the shipped model in native MuJoCo (the MJX plant's model, servos
     and calibration, without its compile), no hand force, or `push` (N, world) at the far
-    end for the first half: (readings (n, 6), tanks (n,), oscillation indices (n,))."""
+    end for the first half, the controller given readings `delay` periods old:
+    (readings (n, 6), tanks (n,), oscillation indices (n,))."""
+    import collections
+
     import mujoco
 
     from jaxwbc.sim import mjx_plant
@@ -205,7 +232,9 @@ def _at_rest(params, seconds=2.0, dt=0.002, push=None):
         return jaxwbc.Observation.create(wrench, data.qpos[:3], data.qpos[3:n])
 
     end = name(mujoco.mjtObj.mjOBJ_SITE, "plank_end")
-    state, reference = jaxwbc.init(params, robot, observe()), jnp.asarray(data.qpos[:n])
+    first = observe()
+    state, reference = jaxwbc.init(params, robot, first), jnp.asarray(data.qpos[:n])
+    in_transit = collections.deque([first] * delay)
     readings, tanks, indices = [], [], []
     steps = round(seconds / dt)
     for k in range(steps):
@@ -214,7 +243,8 @@ def _at_rest(params, seconds=2.0, dt=0.002, push=None):
             data.xfrc_applied[plank] = np.asarray(
                 mjx_plant.end_force_wrench(data.site_xpos[end], data.xipos[plank], hand)
             )
-        obs = observe()
+        in_transit.append(observe())
+        obs = in_transit.popleft()
         command, state, info = step(state, obs)
         readings.append(np.asarray(obs.wrench))
         tanks.append(float(info.tank_energy))
@@ -259,6 +289,24 @@ def test_a_push_on_the_plank_leaves_the_preset_calm_and_its_tank_above_the_floor
     _, tanks, indices = _at_rest(params, seconds=3.0, push=[15.0, 0.0, 0.0])
     assert indices.max() < DETECTION_THRESHOLD
     assert tanks.min() >= float(params.tank.energy_min) - 1e-9
+
+
+def test_with_the_readings_6_ms_old_a_push_across_the_plank_leaves_the_default_calm():
+    """The default on the shipped model, the readings three periods old, 15 N across the
+    plank for 1.5 s: the law's linear mass stops at the load's floor (3.5 kg) and the
+    oscillation index stays below the evaluation's threshold. The reference is the same
+    run with the floor at `mass_min` (1 kg): the neutral loop of `admittance` (the load's
+    5 kg against the rendered mass) rings, above the threshold for longer than the
+    evaluation's criterion (measured 18.5 N, 2.4 s, against 1.7 N)."""
+    from jaxwbc.control.oscillation import DETECTION_THRESHOLD, SUSTAINED_SECONDS
+
+    dt, push = 0.002, [0.0, 15.0, 0.0]
+    _, tanks, calm = _at_rest(PARAMS, seconds=3.0, dt=dt, push=push, delay=3)
+    assert calm.max() < DETECTION_THRESHOLD
+    assert tanks.min() >= float(PARAMS.tank.energy_min) - 1e-9
+    unfloored = PARAMS.replace(load_mass_floor=0.0).validate()
+    _, _, ringing = _at_rest(unfloored, seconds=3.0, dt=dt, push=push, delay=3)
+    assert np.sum(ringing > DETECTION_THRESHOLD) * dt > SUSTAINED_SECONDS
 
 
 @pytest.mark.parametrize("preset", ["paper", "paper_twist"])

@@ -43,7 +43,26 @@ Discrete-time choices:
   it exceed M_f once D rises by more than ~19 N s/m above D_f, against its own intent
   ("the load does not feel heavier"), and following the unclamped D (220 N s/m at a
   stiff hand's reversal) made M jump from 3.5 to 16 kg within 10 ms. Then M is clamped
-  to [mass_min, mass_max].
+  to [mass_min, mass_max], with the linear axes' floor raised by the load (below).
+
+The held load behind a late reading (`mass_floor`, `load_mass_floor`). The sensor sits
+between the flange and the plank, so its reading carries minus the plank's inertia in
+the motion the controller commanded some milliseconds before. Per axis, with the
+rendered mass M, the load's mass m and the reading tau old, M a(t) = F_h - m a(t - tau)
+- D v is a neutral delay equation: once m / M > 1 its fast roots leave the left half
+plane for any tau > 0, and the servos' lag only moves the bound. Measured on MJX, the
+stress operators with the readings 4 ms old (a robot's F/T stream): with the 1 kg floor
+the law rang at 16-22 Hz (in the yaw torque and the forces across the plank) on 19 of
+100 draws, the shipped tuned gains (a 0.5 kg floor) on all of them, while the fixed
+admittance (M_f = 4 kg throughout) fought the stiff operators on 33 against 25 with
+present readings. So the
+linear floor is `load_mass_floor` (0.7) times the declared load's mass (`Robot.load_mass`,
+5 kg for the plank: 3.5 kg), never above M_f. The share is measured, not derived: 0.5
+left 4 of 32 tuned draws ringing, 0.7 none. The angular floor is not raised: an angular
+floor above the plank's 10.4 kg m^2 about the grasp rang more (7 of 16 draws against 2),
+the yaw being driven through the forces. A robot that declares no load (the kinematic
+plant's) keeps `mass_min`. Passivity is untouched: the floor is a clamp of the law's
+target, and the growth bound below holds for any clamp.
 
 Passivity of the time-varying mass (`advance`). With the storage S = 1/2 M xd^2 per
 axis, M xdd + D xd = F gives dS/dt = F xd - (D - dM/dt / 2) xd^2: the admittance is
@@ -125,6 +144,11 @@ class AdmittanceParams(ParamGroup):
         [1.0, 1.0, 1.0, 2.5, 2.5, 2.5], shape=(N_TWIST,), unit=_LINEAR_ANGULAR, gt=0,
         le="mass_default", doc="lower clamp of the adapted mass",
     )  # fmt: skip
+    load_mass_floor: jax.Array = param(
+        0.7, ge=0, unit="x load mass",
+        doc="the linear adapted mass stays above this share of the held load's mass "
+        "(Robot.load_mass; at most M_f): the load's inertia behind a late reading",
+    )  # fmt: skip
     mass_max: jax.Array = param(
         [16.0, 16.0, 16.0, 40.0, 40.0, 40.0], shape=(N_TWIST,), unit=_LINEAR_ANGULAR,
         ge="mass_default", doc="upper clamp of the adapted mass",
@@ -175,9 +199,20 @@ def desired_acceleration(
     return (force - params.damping_default * velocity) / params.mass_default
 
 
-def adapt(params: AdmittanceParams, velocity: jax.Array, force: jax.Array) -> Adaptation:
+def mass_floor(params: AdmittanceParams, load_mass) -> jax.Array:
+    """(N_TWIST,) the lower clamp of the adapted mass: `mass_min`, with the linear axes
+    raised to `load_mass_floor` times the held load's mass (never above M_f)."""
+    mass_min = jnp.asarray(params.mass_min)
+    linear = jnp.minimum(params.load_mass_floor * load_mass, params.mass_default[:3])
+    return jnp.concatenate([jnp.maximum(mass_min[:3], linear), mass_min[3:]])
+
+
+def adapt(
+    params: AdmittanceParams, velocity: jax.Array, force: jax.Array, floor=None
+) -> Adaptation:
     """The law's mass and damping from the intention of each axis (module docstring);
-    `advance` bounds the mass's growth."""
+    `advance` bounds the mass's growth. `floor`: the mass's lower clamp (`mass_floor`;
+    default `mass_min`)."""
     mass_f, damping_f = params.mass_default, params.damping_default
     acceleration = desired_acceleration(params, velocity, force)
     if params.adaptation == "vector":  # static: the paper's law as printed
@@ -199,7 +234,8 @@ def adapt(params: AdmittanceParams, velocity: jax.Array, force: jax.Array) -> Ad
         mass_f,
         DECELERATING_MASS_MARGIN * mass_f,
     )
-    mass = jnp.clip(jnp.where(accelerating, mass_acc, mass_dec), params.mass_min, params.mass_max)
+    floor = params.mass_min if floor is None else floor
+    mass = jnp.clip(jnp.where(accelerating, mass_acc, mass_dec), floor, params.mass_max)
     return Adaptation(
         mass=mass,
         damping=damping,
@@ -218,12 +254,14 @@ class Step(NamedTuple):
     dissipated: jax.Array  # (N_TWIST,) J: D int xd^2 dt over the step
 
 
-def advance(params: AdmittanceParams, mass, damping, velocity, force, dt, calm=False) -> Step:
+def advance(
+    params: AdmittanceParams, mass, damping, velocity, force, dt, calm=False, floor=None
+) -> Step:
     """Integrate one step with the previous `mass` and the law's damping, then move the
     mass towards the law's, within the passivity bound (module docstring). `mass` and
     `damping` are the previous step's; with `calm` (the oscillation observer fired) the
-    targets are M_f and D_f instead of the law's."""
-    adapted = adapt(params, velocity, force)
+    targets are M_f and D_f instead of the law's; `floor` as in `adapt`."""
+    adapted = adapt(params, velocity, force, floor)
     adapted = adapted._replace(
         mass=jnp.where(calm, params.mass_default, adapted.mass),
         damping=jnp.where(calm, params.damping_default, adapted.damping),

@@ -169,13 +169,14 @@ class Params:
         arm-only safety row, and the adaptation law as printed (`adaptation="vector"`).
         One departure: the load's inertia is compensated (`load_compensation`), without
         which this preset cannot stand still on MJX (its arm-led motion closes the loop
-        of `jaxwbc.control.load` through the stiff arm servos: 354 N at rest). Everything
-        else as `default`; keyword arguments override."""
+        of `jaxwbc.control.load` through the stiff arm servos: 354 N at rest). The mass
+        clamps are the paper's (no `load_mass_floor`). Everything else as `default`;
+        keyword arguments override."""
         import numpy as np
 
         paper = {
             "qdot_weight": np.ones(N_QDOT), "safety_arm_only": True, "adaptation": "vector",
-            "load_compensation": True,
+            "load_compensation": True, "load_mass_floor": 0.0,
         }  # fmt: skip
         return cls.default(dtype, **{**paper, **overrides})
 
@@ -464,8 +465,9 @@ def step(
     calm = params.admittance.oscillation_observer & (
         oscillation_index > params.admittance.oscillation_threshold
     )
+    floor = admittance.mass_floor(params.admittance, robot.load_mass)
     adapted = admittance.advance(
-        params.admittance, state.mass, state.damping, state.velocity, wrench, dt, calm
+        params.admittance, state.mass, state.damping, state.velocity, wrench, dt, calm, floor
     )
     velocity_a = adapted.velocity
     qdot_adm = problem.admittance_qdot(params.motion, J, velocity_a)

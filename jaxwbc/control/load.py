@@ -34,7 +34,9 @@ the tank below zero, while `paper_twist` and the default preset without it staye
 commanded one (the wheels' and joints' servos lag it), and m (a_cmd - a) enters a loop of
 gain m / M > 1. So only `paper` uses it: with W = I its motion is the arm's, which cannot
 stand still without it, and which cannot then take a push either
-(`tests/test_stability.py`). The lasting remedy is a rendered inertia above the load's.
+(`tests/test_stability.py`). What the other presets do instead is render enough of the
+load's inertia: the adapted linear mass never falls below a share of the load's mass
+(`admittance.mass_floor`), which holds with readings milliseconds late.
 """
 
 from __future__ import annotations
