@@ -105,8 +105,24 @@ def _skew(v):
     return np.array([[0.0, -v[2], v[1]], [v[2], 0.0, -v[0]], [-v[1], v[0], 0.0]])
 
 
+def _rotation_vector(R):
+    w = 0.5 * np.array([R[2, 1] - R[1, 2], R[0, 2] - R[2, 0], R[1, 0] - R[0, 1]])
+    sin = math.sqrt(w @ w + np.finfo(float).tiny)
+    angle = math.atan2(sin, 0.5 * (np.trace(R) - 1.0))
+    return w * (angle / sin if sin > 1e-6 else 1.0 + angle * angle / 6)
+
+
+def _phi(a):
+    """(1 - e^{-a}) / a, by its series below 1e-4 (as `admittance._phi`)."""
+    return np.where(a < 1e-4, 1 - a / 2 + a * a / 6, -np.expm1(-np.maximum(a, 1e-300)) / a)
+
+
 class NumpyController:
-    """The controller step (jaxwbc.control.controller.step) in NumPy, QP by OSQP."""
+    """The controller step (jaxwbc.control.controller.step) in NumPy, QP by OSQP: the
+    passive mass law with its lag and growth bound and the load's mass floor, the tank
+    charged by the measured port, the speed box's and the tank floor's scaling of the
+    admittance velocity, the CBF rows and the hard tank row. The default flags only (the
+    per-axis law, no load compensation, no oscillation observer)."""
 
     def __init__(self, params: dict, flags: tuple, robot: dict, n_obstacles, pinv_threshold):
         """`params`, `robot`: NumPy dicts (see `numpy_inputs`); `flags`: the enable_* bools."""
@@ -145,24 +161,53 @@ class NumpyController:
         self.damping = p["damping_default"].copy()
         self.tank = float(p["tank_energy_init"])
         self.qdot = np.zeros(8)
+        self.wrench = np.zeros(6)  # the last reading, held over the period
+        self.tool = None  # the tool's pose at the last reading
+
+    def _admittance(self, wrench, dt):
+        """(velocity, mass, damping) after one step of `admittance.advance`."""
+        p = self.p
+        Mf, Df, v = p["mass_default"], p["damping_default"], self.velocity
+        xdd = (wrench - Df * v) / Mf
+        accelerating, magnitude = xdd * v >= 0, np.abs(xdd)
+        D_law = np.where(accelerating, Df - p["alpha_a"] * magnitude, Df + p["alpha_d"] * magnitude)
+        D_law = np.clip(D_law, p["damping_min"], p["damping_max"])
+        ratio = Mf / Df
+        decelerating = ratio * (1 - p["beta"] * (1 - np.exp(-p["eta"] * (D_law - Df)))) * D_law
+        margin = 0.01 * Mf  # admittance.DECELERATING_MASS_MARGIN
+        excess = np.maximum(decelerating - Mf, 0.0)
+        decelerating = np.where(decelerating > Mf, Mf - margin * np.expm1(-excess / margin),
+                                decelerating)  # fmt: skip
+        floor = p["mass_min"].copy()
+        load = np.minimum(p["load_mass_floor"] * self.r["load_mass"], Mf[:3])
+        floor[:3] = np.maximum(floor[:3], load)
+        M_law = np.clip(np.where(accelerating, ratio * D_law, decelerating), floor, p["mass_max"])
+        gain = -math.expm1(-dt / max(float(p["smoothing"]), np.finfo(float).tiny))
+        M_target = self.mass + gain * (M_law - self.mass)
+        D = self.damping + gain * (D_law - self.damping)
+        M = self.mass  # the step integrates with the previous mass
+        a = D * dt / M
+        velocity = np.exp(-a) * v + dt / M * _phi(a) * wrench
+        steady = wrench / D
+        transient = v - steady
+        squared = dt * (steady**2 + 2 * steady * transient * _phi(a) + transient**2 * _phi(2 * a))
+        dissipated = D * np.maximum(squared, 0.0)
+        end_sq = velocity * velocity
+        bounded = end_sq > np.finfo(float).tiny
+        growth = 2 * dissipated / np.where(bounded, end_sq, 1.0)
+        mass = np.where(bounded, np.minimum(M_target, M + growth), M_target)
+        return velocity, mass, D
 
     def step(self, wrench, base_pose, q_arm, obstacles, mask, dt):
         p, r = self.p, self.r
         p_tool, R_tool, J, p_arm_tool, J_arm = np_whole_body(r, base_pose, q_arm)
-        # admittance: intention, adaptation, exact ZOH integration
-        Mf, Df = p["mass_default"], p["damping_default"]
-        xdd = (wrench - Df * self.velocity) / Mf
-        acc = xdd * self.velocity >= 0
-        mag = np.abs(xdd)
-        d_acc, d_dec = Df - p["alpha_a"] * mag, Df + p["alpha_d"] * mag
-        ratio = Mf / Df
-        m_acc = ratio * d_acc
-        m_dec = ratio * (1 - p["beta"] * (1 - np.exp(-p["eta"] * (d_dec - Df)))) * d_dec
-        D = np.clip(np.where(acc, d_acc, d_dec), p["damping_min"], p["damping_max"])
-        M = np.clip(np.where(acc, m_acc, m_dec), p["mass_min"], p["mass_max"])
-        a = D * dt / M
-        phi = np.where(a < 1e-4, 1 - a / 2 + a * a / 6, -np.expm1(-np.maximum(a, 1e-300)) / a)
-        velocity = np.exp(-a) * self.velocity + dt / M * phi * wrench
+        work = 0.0
+        if self.tool is not None:
+            turned = _rotation_vector(R_tool @ self.tool[1].T)
+            moved = np.concatenate([p_tool - self.tool[0], turned])
+            work = float(self.wrench @ moved)
+        tank = min(self.tank + work, float(p["tank_energy_max"]))
+        velocity, M, D = self._admittance(wrench, dt)
         # weighted damped pseudo-inverse
         w = p["qdot_weight"]
         scale = 1 / np.sqrt(w)
@@ -170,6 +215,14 @@ class NumpyController:
         gram = Js @ Js.T
         lam = max(self.threshold**2 - np.linalg.eigvalsh(gram)[0], 0.0)
         qdot_adm = scale * (Js.T @ np.linalg.solve(gram + lam * np.eye(6), velocity))
+        speed_max = np.concatenate([np.full(2, p["wheel_speed_max"]), p["joint_speed_max"]])
+        ratio = float(np.max(np.abs(qdot_adm) / speed_max))
+        speed_scale = 1.0 / ratio if ratio > 1.0 else 1.0
+        velocity, qdot_adm = speed_scale * velocity, speed_scale * qdot_adm
+        budget = max(tank - float(p["tank_energy_min"]), 0.0)
+        given = max(-dt * float(wrench @ (J @ qdot_adm)), 0.0)
+        energy_scale = budget / given if given > budget else 1.0
+        velocity, qdot_adm = energy_scale * velocity, energy_scale * qdot_adm
         # CBF rows: safety (full Jacobian, or the paper's arm-only row with the base's
         # motion predicted from the last wheel speeds)
         normals, lowers, uppers, weights, masks = [], [], [], [], []
@@ -229,9 +282,8 @@ class NumpyController:
         A[:k, 8:] = np.eye(k)
         A[k, :8] = tank_normal
         A[k + 1 :] = np.eye(n)
-        speed_max = np.concatenate([np.full(2, p["wheel_speed_max"]), p["joint_speed_max"]])
         box = np.concatenate([speed_max, np.full(k, np.inf)])
-        lo = np.concatenate([lowers, [min(p["tank_energy_min"] - self.tank, 0.0)], -box])
+        lo = np.concatenate([lowers, [min(p["tank_energy_min"] - tank, 0.0)], -box])
         hi = np.concatenate([uppers, [np.inf], box])
         P_diag = 2 * np.concatenate([w, np.array(weights, float)])
         q = np.concatenate([-2 * w * qdot_adm, np.zeros(k)])
@@ -240,9 +292,8 @@ class NumpyController:
         result = self.solver.solve()
         healthy = result.info.status_val in (1, 2)  # solved, solved inaccurate
         qdot = result.x[:8] if healthy else np.zeros(8)
-        power = wrench @ (J @ qdot)
+        self.tank, self.wrench, self.tool = tank, wrench.copy(), (p_tool, R_tool)
         if healthy:
-            self.tank = min(self.tank + dt * power, float(p["tank_energy_max"]))
             self.velocity, self.mass, self.damping = velocity, M, D
         self.qdot = qdot
         return qdot

@@ -29,8 +29,9 @@ KINDS = tuple(RULE)
 DEFAULT_DURATION = {"wrench-spike": 0.02}
 SPIKE_FORCE = 250.0  # N along world x: well above any pull a person makes
 # The shaking's force on the plank (at its centre of mass) along world x: 8 Hz, above a person's
-# voluntary bandwidth and near the 5-10 N index of a fought stop once sensed
-SHAKE_FORCE, SHAKE_HZ = 15.0, 8.0
+# voluntary bandwidth. 25 N: with the load's mass floor the robot gives way less and the
+# 15 N first used raised the index past 3 N only ~0.15 s after the window's 0.5 s
+SHAKE_FORCE, SHAKE_HZ = 25.0, 8.0
 
 
 @dataclasses.dataclass(frozen=True)
