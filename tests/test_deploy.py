@@ -129,7 +129,11 @@ def _run(backend, tmp_path, robot, config, duration=DURATION, reset_at=(RESET_AT
 
 
 def _commands(topics):
-    times = np.array([m["step"] * PERIOD for _, m in topics["/jaxwbc/command"]])
+    """Each cycle's command and the loop's clock when it chose it (the step's due time
+    lags the clock on a cycle that runs late)."""
+    chosen = {m["step"]: m["step"] * PERIOD + m["lateness"] + m["read"] + m["control"]
+              for _, m in topics["/jaxwbc/timing"]}  # fmt: skip
+    times = np.array([chosen[m["step"]] for _, m in topics["/jaxwbc/command"]])
     values = np.array([m["wheel_speeds"] + m["joint_speeds"] for _, m in topics["/jaxwbc/command"]])
     return times, values
 
@@ -162,7 +166,7 @@ def test_each_fault_trips_its_rule_ramps_to_zero_and_latches_until_reset(live, t
     starts = np.flatnonzero(stopped & ~np.concatenate([[False], stopped[:-1]]))
     ends = [start + (np.argmax(~stopped[start:]) if not stopped[start:].all() else
                      len(stopped) - start) for start in starts]  # fmt: skip
-    assert times[starts[0]] >= first_time - PERIOD, (times[starts[0]], first_time)
+    assert times[starts[0]] >= first_time - 1e-6, (times[starts[0]], first_time)
     ramp = loop.safe_stop.config.ramp_time_max
     for start, end in zip(starts, ends, strict=True):  # the fault's stop, and any later one
         elapsed = times[start:end] - times[start]
