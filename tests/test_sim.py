@@ -239,6 +239,34 @@ def test_vmap_over_8_params_equals_8_separate_rollouts():
     assert len(set(np.round(efforts, 9))) > 1  # the settings do change the closed loop
 
 
+def test_the_carry_is_batched_from_the_start_and_unchanged_to_the_bit():
+    """Tying the carry to the params (to spare vmap's fixed point over the scans) must not
+    change a bit, -0.0 included, even with inf and NaN among the params; and under vmap
+    over params its evolving leaves come out batched, the constant ones not."""
+    scenario = scenario_lib.builtin("straight").replace(duration=0.2)
+    params = jaxwbc.Params.default()
+    carry = loop.start(scenario, params, KINEMATIC)
+    carry = carry._replace(sample=jax.tree.map(lambda x: -0.0 * jnp.ones_like(x)
+                                               if jnp.issubdtype(x.dtype, jnp.floating) else x,
+                                               carry.sample))  # fmt: skip
+    odd = jax.tree.map(lambda x: x * np.inf, params)  # inf, and NaN where a leaf is 0
+    tied = jax.jit(loop._batched_from_the_start)(odd, carry)
+    for a, b in zip(jax.tree.leaves(carry), jax.tree.leaves(tied), strict=True):
+        a, b = np.asarray(a), np.asarray(b)
+        assert a.dtype == b.dtype and a.tobytes() == b.tobytes()
+    stacked = stack(params, params.replace(alpha_a=jnp.asarray(3.0)))
+
+    def unbatched(field):
+        return jax.vmap(lambda p: getattr(loop._batched_from_the_start(p, carry), field),
+                        out_axes=None)  # fmt: skip
+
+    for field in ("plant", "controller", "accumulators", "sample"):
+        with pytest.raises(ValueError, match="out_axes"):
+            unbatched(field)(stacked)
+    for field in ("operator", "start", "step"):
+        jax.tree.map(np.asarray, unbatched(field)(stacked))
+
+
 def test_rollout_is_differentiable_with_checkpointing():
     """d(mean effort)/d(alpha_a) through 600 closed-loop steps equals central differences."""
     scenario = scenario_lib.builtin("straight").replace(duration=1.2)

@@ -226,6 +226,7 @@ def advance(
     the backward pass: memory of a gradient bounded by one step per log sample).
     """
     robot = robot if robot is not None else plant.robot
+    carry = _batched_from_the_start(params, carry)
     body = functools.partial(_control_step, scenario, params, plant, robot)
     if checkpoint:
         body = jax.checkpoint(body)
@@ -238,6 +239,35 @@ def advance(
         return carry, carry.sample
 
     return jax.lax.scan(outer, carry, None, length=n_log)
+
+
+def _batched_from_the_start(params, carry: Carry) -> Carry:
+    """`carry` with its evolving leaves tied to `params` and to the carry's own leaves by
+    an exact zero, so that under `vmap` they are batched before the first step.
+
+    After one step they are batched anyway. But scan's batching rule finds that out by a
+    fixed point that batches the whole body once per round, and the nested scans multiply
+    the rounds: it was most of a rollout's tracing time under `vmap`. Batched from the
+    start, each scan settles in one round. The constant leaves (the operator's plan, the
+    path's start, the step counter) are left as they are.
+    """
+    leaves = [x for x in jax.tree.leaves((params, carry)) if _numeric(x)]
+    tag = sum(jnp.sum(jnp.asarray(x, jnp.float32)) for x in leaves)
+    # +0 even where tag is inf or NaN, and x - (+0) is x to the bit (-0 included); its
+    # tangent (0 too) depends on params, so the tangent carries are batched as well
+    zero = 0.0 * jnp.abs(jnp.where(jnp.isfinite(tag), tag, 0.0))
+
+    def tie(x):
+        if not _numeric(x):
+            return x
+        return x | (zero != 0) if x.dtype == jnp.bool_ else x - zero.astype(x.dtype)
+
+    evolving = ("plant", "controller", "accumulators", "operator_state", "sample", "in_transit")
+    return carry._replace(**{name: jax.tree.map(tie, getattr(carry, name)) for name in evolving})
+
+
+def _numeric(x) -> bool:
+    return not jax.dtypes.issubdtype(jnp.result_type(x), jax.dtypes.extended)
 
 
 def finish(scenario: Scenario, carry: Carry) -> Metrics:
