@@ -138,14 +138,12 @@ _SEARCHES = {"halton": _halton, "random": _random, "cmaes": _cmaes}
 def _held_out_table(spec, methods: dict) -> dict:
     """Each method's pick, the paper defaults and the fixed admittance on the held-out
     draws: per-draw losses, ratios with paired CIs, worst draw, oscillating draws."""
-    import jax
 
     from jaxwbc.control.oscillation import SUSTAINED_SECONDS
     from jaxwbc.evaluate.bootstrap import paired_ratio
 
-    _, loss_of_params, base = tune_lib.make_loss(spec)
-    keys = tune_lib._keys(spec, tune_lib.HELD_OUT, 0, spec.held_out)
-    evaluate = jax.jit(lambda params: loss_of_params(params, keys))
+    base = tune_lib.make_loss(spec)[2]
+    evaluate = tune_lib.held_out_loss(spec)
     rows = {"fixed": {"params": base.fixed_admittance()},
             "paper_defaults": {"params": base}, **methods}  # fmt: skip
     draws = {}

@@ -527,20 +527,13 @@ def _compiled(spec: TuneSpec):
     loss_fn, _, base = make_loss(spec)
     optimizer = _optimizer(spec)
 
-    def total(z, keys):
-        values = jax.vmap(lambda one: loss_fn(one, keys)[0])(z)
-        return jax.numpy.sum(values), values
+    def one(z, opt_state, keys):
+        (value, _), grad = jax.value_and_grad(loss_fn, has_aux=True)(z, keys)
+        updates, opt_state = optimizer.update(grad, opt_state, z)
+        return z + updates, opt_state, value
 
-    def step(z, opt_state, keys):
-        # Every start takes its own step on the same draws. The starts do not interact,
-        # so the gradient of their sum is each start's own gradient, and batching before
-        # differentiating traces the closed loop in a fraction of the time of batching
-        # the differentiated loop (whose scans batch by fixed points, round after round).
-        (_, values), grad = jax.value_and_grad(total, has_aux=True)(z, keys)
-        updates, opt_state = jax.vmap(optimizer.update)(grad, opt_state, z)
-        return z + updates, opt_state, values
-
-    update = jax.jit(step)
+    # every start of the population takes its own step on the same draws
+    update = jax.jit(jax.vmap(one, in_axes=(0, 0, None)))
     # the robust loss and each draw's loss of a batch of settings (no gradient)
     forward = jax.jit(jax.vmap(lambda z, keys: (lambda r: (r[0], r[1][0]))(loss_fn(z, keys)),
                                in_axes=(0, None)))  # fmt: skip
@@ -653,7 +646,7 @@ def tune(
     if gradient is not None and spec.method != "gradient":
         candidates["gradient"] = gradient
     candidates["tuned"] = tuned
-    report["held_out"] = _held_out(spec, make_loss(spec)[1], candidates)
+    report["held_out"] = _held_out(spec, candidates)
     if spec.evaluation_draws:
         report["evaluation"] = _evaluation(spec, out, candidates)
     files.atomic_write(out / "report.json", json.dumps(report, indent=1))
@@ -844,13 +837,22 @@ def _read_columns(path: Path, settings: int) -> dict[str, np.ndarray]:
     return {name: np.array([float(row[name]) for row in rows]) for name in rows[0]}
 
 
-def _held_out(spec: TuneSpec, loss_of_params, candidates: dict) -> dict:
-    """Robust loss, worst draw and mean metrics of each {name: Params} on draws never
-    used in training."""
+@functools.cache
+def held_out_loss(spec: TuneSpec):
+    """Jitted params -> (robust loss, (each draw's loss, metrics)) on the held-out draws,
+    which training never sees: one compile per spec and process, shared by the tuning's
+    report and the baselines' table."""
     import jax
 
     keys = _keys(spec, HELD_OUT, 0, spec.held_out)
-    evaluate = jax.jit(lambda params: loss_of_params(params, keys))
+    loss_of_params = make_loss(spec)[1]
+    return jax.jit(lambda params: loss_of_params(params, keys))
+
+
+def _held_out(spec: TuneSpec, candidates: dict) -> dict:
+    """Robust loss, worst draw and mean metrics of each {name: Params} on draws never
+    used in training."""
+    evaluate = held_out_loss(spec)
     result = {}
     for name, params in candidates.items():
         loss, (losses, metrics) = evaluate(params)
