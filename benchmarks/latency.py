@@ -44,7 +44,7 @@ from jaxwbc import export  # noqa: E402
 from jaxwbc.control import kinematics  # noqa: E402
 
 sys.path.insert(0, str(Path(__file__).resolve().parent))
-from rollout import NumpyController, numpy_inputs  # noqa: E402
+from rollout import NumpyController, _quiet_stdout, numpy_inputs  # noqa: E402
 
 DT = 0.002
 LOG_STEPS = 1000
@@ -138,7 +138,8 @@ def main() -> None:
              "NumPy + OSQP baseline"]  # fmt: skip
     candidates = [(artifact_step, args.calls // rounds), (live_step, args.calls // rounds),
                   (baseline_step, baseline_calls // rounds)]  # fmt: skip
-    times = measure_interleaved(candidates, args.warmup, rounds)
+    with _quiet_stdout():  # OSQP prints even with verbose off
+        times = measure_interleaved(candidates, args.warmup, rounds)
     rows = list(zip(names, times, strict=True))
 
     reference = np.median(rows[-1][1])
