@@ -316,10 +316,18 @@ def test_a_population_descends_each_start_on_its_own():
     loss_fn, _, update, optimizer, _ = tune_lib._compiled(spec)
     keys = tune_lib._keys(spec, 0, 0, spec.randomisations)
     z = jnp.asarray(starts)
-    _, _, values = update(z, jax.vmap(optimizer.init)(z), keys)
+    state = jax.vmap(optimizer.init)(z)
+    z_after, _, values = update(z, state, keys)
     for i in range(3):  # the batched step's loss is each start's own loss
         alone, _ = jax.jit(loss_fn)(z[i], keys)
         np.testing.assert_allclose(values[i], alone, rtol=1e-10)
+    # the starts share one gradient pass: moving one start leaves the others' steps
+    # unchanged to the bit
+    moved = z.at[2].add(1.0)
+    z_moved, _, values_moved = update(moved, state, keys)
+    assert values_moved[2] != values[2] and (z_moved[2] != z_after[2] + 1.0).any()
+    np.testing.assert_array_equal(np.asarray(z_moved[:2]), np.asarray(z_after[:2]))
+    np.testing.assert_array_equal(np.asarray(values_moved[:2]), np.asarray(values[:2]))
     with pytest.raises(ConfigError, match=r"loss\.comfort"):
         tune_lib.from_dict({"loss": {"comfort": 1.0}})
     with pytest.raises(ConfigError, match=r"start\.beta\.high"):

@@ -527,13 +527,20 @@ def _compiled(spec: TuneSpec):
     loss_fn, _, base = make_loss(spec)
     optimizer = _optimizer(spec)
 
-    def one(z, opt_state, keys):
-        (value, _), grad = jax.value_and_grad(loss_fn, has_aux=True)(z, keys)
-        updates, opt_state = optimizer.update(grad, opt_state, z)
-        return z + updates, opt_state, value
+    def total(z, keys):
+        values = jax.vmap(lambda one: loss_fn(one, keys)[0])(z)
+        return jax.numpy.sum(values), values
 
-    # every start of the population takes its own step on the same draws
-    update = jax.jit(jax.vmap(one, in_axes=(0, 0, None)))
+    def step(z, opt_state, keys):
+        # Every start takes its own step on the same draws. The starts do not interact,
+        # so the gradient of their sum is each start's own gradient (bit for bit, measured),
+        # and batching before differentiating spares the tracing of the differentiated
+        # loop's batching, whose scans find their batched carries by fixed points.
+        (_, values), grad = jax.value_and_grad(total, has_aux=True)(z, keys)
+        updates, opt_state = jax.vmap(optimizer.update)(grad, opt_state, z)
+        return z + updates, opt_state, values
+
+    update = jax.jit(step)
     # the robust loss and each draw's loss of a batch of settings (no gradient)
     forward = jax.jit(jax.vmap(lambda z, keys: (lambda r: (r[0], r[1][0]))(loss_fn(z, keys)),
                                in_axes=(0, None)))  # fmt: skip
