@@ -226,6 +226,8 @@ def test_deadline_and_controller_fault_rules(live, tmp_path, nan, rule):
     first_time, first_rule, _ = _tripped_by_the_fault(summary, 0.5)
     assert first_rule == rule
     assert summary.resets == 1, summary.trips  # once the controller behaves, a reset restarts it
+    resets = [m["time"] for _, m in topics["/jaxwbc/event"] if m["kind"] == "reset"]
+    _retripped_by_the_pace(summary, resets[0])  # the slowness ended at 0.7 s
     ran = [m["step"] * PERIOD for _, m in topics["/jaxwbc/info"] if m["ran"]]
     assert max(ran) > 1.1, summary.trips
     # a NaN command trips at once
