@@ -138,11 +138,10 @@ _SEARCHES = {"halton": _halton, "random": _random, "cmaes": _cmaes}
 def _held_out_table(spec, methods: dict) -> dict:
     """Each method's pick, the paper defaults and the fixed admittance on the held-out
     draws: per-draw losses, ratios with paired CIs, worst draw, oscillating draws."""
-
     from jaxwbc.control.oscillation import SUSTAINED_SECONDS
     from jaxwbc.evaluate.bootstrap import paired_ratio
 
-    base = tune_lib.make_loss(spec)[2]
+    base = tune_lib._compiled(spec)[1]
     evaluate = tune_lib.held_out_loss(spec)
     rows = {"fixed": {"params": base.fixed_admittance()},
             "paper_defaults": {"params": base}, **methods}  # fmt: skip
