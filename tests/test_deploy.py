@@ -73,8 +73,22 @@ def _bound(loop, rule: str) -> float:
         "stale-joints": config.joints_max_age, "non-finite": 0.0, "wrench-limit": 0.0,
         "grip-lost": config.grip_window, "command-ack": config.command_ack_max_age,
         "comm-loss": config.comm_timeout,
-        "oscillation": config.oscillation_duration + oscillation.WINDOW,
     }[rule]  # fmt: skip
+
+
+def _index_above_since(topics, limit: float, trip: float) -> float:
+    """When (loop clock, read time) the oscillation index's last stretch above `limit`
+    before `trip` began: the rule counts its duration from there."""
+    read = {m["step"]: m["time"] for _, m in topics["/jaxwbc/observation"]}
+    steps = [(read[m["step"]], float(m["oscillation_index"]))
+             for _, m in topics["/jaxwbc/info"] if "oscillation_index" in m]  # fmt: skip
+    since = None
+    for at, index in steps:
+        if at >= trip:
+            break
+        since = (since or at) if index > limit else None
+    assert since is not None, "the index was not above its limit when the rule tripped"
+    return since
 
 
 def _tripped_by_the_fault(summary, injected: float):
@@ -97,10 +111,11 @@ def _retripped_by_the_pace(summary, reset: float) -> None:
                     f"{reset:.3f} s: this machine stalled the loop ({again[0][2]})")  # fmt: skip
 
 
-# The shaking must outlast the oscillation rule's duration and the index's rise, and the
-# reset comes after it: (fault duration, reset, run duration) s
+# The shaking must outlast the oscillation rule's duration and the index's rise (0.33 s
+# here, 0.54 s on CI's machine), and the reset comes after it: (fault duration, reset,
+# run duration) s
 _OSCILLATION = DEFAULTS.oscillation_duration + oscillation.WINDOW
-SHAKING = (_OSCILLATION + 0.2, FAULT_AT + _OSCILLATION + 0.5)
+SHAKING = (_OSCILLATION + 0.5, FAULT_AT + _OSCILLATION + 0.8)
 SHAKING = (*SHAKING, SHAKING[1] + 0.6)
 SCHEDULING = 3 * PERIOD + 0.02  # s: a sensor sample's age, the cycle, a late wake-up
 
@@ -152,8 +167,14 @@ def test_each_fault_trips_its_rule_ramps_to_zero_and_latches_until_reset(live, t
     injected = robot.origin + FAULT_AT - loop._t0  # on the loop's clock
     first_time, first_rule, _ = _tripped_by_the_fault(summary, injected)
     assert first_rule == rule, summary.trips
-    bound = _bound(loop, rule)
-    assert first_time <= injected + bound + SCHEDULING, (first_time, injected, bound)
+    if rule == "oscillation":  # timed from the index's rise, which the shaken robot sets
+        since = _index_above_since(topics, loop.watchdog.config.oscillation_limit, first_time)
+        assert since >= injected, (since, injected)  # the shaking raised it, nothing before
+        duration = loop.watchdog.config.oscillation_duration
+        assert since + duration <= first_time <= since + duration + SCHEDULING, (first_time, since)
+    else:
+        bound = _bound(loop, rule)
+        assert first_time <= injected + bound + SCHEDULING, (first_time, injected, bound)
 
     times, commands = _commands(topics)
     assert np.isfinite(commands).all()  # nothing non-finite is ever sent
