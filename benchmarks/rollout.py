@@ -437,7 +437,7 @@ def main() -> None:
     from jaxwbc.sim import loop
     from jaxwbc.sim import scenario as scenario_lib
     from jaxwbc.sim.batch import batched
-    from jaxwbc.sim.plant import make_plant
+    from jaxwbc.sim.plants import make_plant
 
     robot = jaxwbc.Robot.mir100_ur10e()
     params = jaxwbc.Params.default()

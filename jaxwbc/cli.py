@@ -4,7 +4,7 @@ Each subcommand's module registers its own parser through `add_command` (which g
 every subcommand the global options and the help format that shows defaults) and
 imports its heavy modules inside its handler. `main` parses, sets the XLA flags with
 `jaxwbc.runtime.configure` (they take effect when jax starts its backend, at the first
-computation), then runs the handler.
+computation), turns on float64 for every command, then runs the handler.
 
 Errors: an expected user error (`jaxwbc.UserError`: a missing or malformed file, a bad
 value, a spec given to the wrong command, a damaged artifact) prints one line,
@@ -17,6 +17,8 @@ from __future__ import annotations
 
 import argparse
 import sys
+
+import jax
 
 from jaxwbc import __version__, runtime
 from jaxwbc.deploy import command as deploy_command
@@ -41,7 +43,8 @@ def _global_options(defaults: bool) -> argparse.ArgumentParser:
     parser.add_argument(
         "--devices", type=int, default=default(None), metavar="N",
         help="number of XLA CPU devices to create; batches are split over them "
-        "(default: one per core available to this process for `sweep`, one otherwise)",
+        "(default: one per core available to this process for `sweep` and `tune`, one "
+        "otherwise)",
     )  # fmt: skip
     parser.add_argument(
         "--debug", action="store_true", default=default(False),
@@ -51,9 +54,6 @@ def _global_options(defaults: bool) -> argparse.ArgumentParser:
 
 
 def _check(args: argparse.Namespace) -> int:
-    import jax
-
-    jax.config.update("jax_enable_x64", True)
     from jaxwbc import selfcheck
 
     return 0 if selfcheck.run(n=args.configurations, seed=args.seed) else 1
@@ -109,10 +109,12 @@ def main(argv: list[str] | None = None) -> int:
     if args.devices is not None and args.devices < 1:
         parser.error(f"--devices={args.devices}: must be >= 1")
     devices = args.devices
-    if devices is None and args.command == "sweep":
+    if devices is None and args.command in ("sweep", "tune"):
         devices = runtime.available_cores()  # one XLA CPU device per core: the batch uses them all
     # the commands that run the controller one step at a time run it in-line
     runtime.configure(host_device_count=devices, in_line=args.command in ("run", "replay"))
+    # `export --dtype float32` turns it off again for its own export
+    jax.config.update("jax_enable_x64", True)
     try:
         return args.handler(args)
     except UserError as error:

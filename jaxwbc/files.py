@@ -24,6 +24,8 @@ import tempfile
 import tomllib
 from pathlib import Path
 
+import numpy as np
+
 from jaxwbc.errors import FileError
 
 _UMASK = os.umask(0)  # read once (setting it is the only way to read it), then restored
@@ -105,8 +107,6 @@ def atomic_write(path: str | Path, data: bytes | str) -> Path:
 
 def atomic_savez(path: str | Path, *, compressed: bool = False, **arrays) -> Path:
     """`numpy.savez` (or `savez_compressed`) of `arrays` to `path`, through `atomic_write`."""
-    import numpy as np
-
     buffer = io.BytesIO()
     (np.savez_compressed if compressed else np.savez)(buffer, **arrays)
     return atomic_write(path, buffer.getvalue())

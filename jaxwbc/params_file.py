@@ -14,19 +14,19 @@ Fields not given keep their defaults; an unknown name or a bad value raises
 
 from __future__ import annotations
 
+import json
 from collections.abc import Mapping
 from pathlib import Path
 
 import numpy as np
 
 from jaxwbc import files
+from jaxwbc.control.controller import Params
 from jaxwbc.errors import ConfigError
 
 
 def to_json(params) -> dict:
     """{group: {field: value}} of every field of `params` (lists for arrays)."""
-    from jaxwbc.control.controller import Params
-
     table = {}
     for flat_name, (group_name, field) in Params.names().items():
         value = params.get(flat_name)
@@ -38,8 +38,6 @@ def to_json(params) -> dict:
 
 def overrides(data: object, source: str) -> dict:
     """The flat {name: value} overrides of a parsed parameter table (module docstring)."""
-    from jaxwbc.control.controller import Params
-
     if not isinstance(data, Mapping):
         raise ConfigError(source, type(data).__name__, "a table of Params fields")
     if "params" in data and isinstance(data["params"], Mapping) and len(data) == 1:
@@ -58,8 +56,6 @@ def overrides(data: object, source: str) -> dict:
 
 def from_json(data: object, dtype=None, source: str = "params"):
     """`Params.default` with the overrides of a parsed table."""
-    from jaxwbc.control.controller import Params
-
     return Params.default(dtype, **overrides(data, source))
 
 
@@ -75,6 +71,4 @@ def read(path: str | Path, dtype=None):
 
 def write(path: str | Path, params) -> Path:
     """Write `params` as JSON (atomically); `read` gives them back exactly."""
-    import json
-
     return files.atomic_write(path, json.dumps(to_json(params), indent=1) + "\n")

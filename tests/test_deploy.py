@@ -27,7 +27,7 @@ from jaxwbc.deploy import faults as faults_lib
 from jaxwbc.deploy import realtime, speed_profile
 from jaxwbc.deploy import watchdog as watchdog_lib
 from jaxwbc.deploy.backend import ArtifactBackend, LiveBackend
-from jaxwbc.deploy.interface import Command
+from jaxwbc.deploy.interface import RobotCommand
 from jaxwbc.deploy.loop import RealTimeLoop
 from jaxwbc.deploy.sim_robot import SimRobot
 
@@ -231,7 +231,7 @@ class _Slow:
         command, info = self.inner.step(obs, dt, reset)
         if self.after <= obs.time < self.until:
             if self.nan:
-                return Command.from_vector(np.full(8, np.nan)), info
+                return RobotCommand.from_vector(np.full(8, np.nan)), info
             time.sleep(3 * PERIOD)
         return command, info
 
@@ -340,7 +340,7 @@ def test_the_simulated_robot_in_its_own_process_relays_readings_commands_and_fau
         assert time.perf_counter() - first.stamps["wrench"] < 0.05  # one clock, fresh
         assert math.isnan(first.command_stamp) and robot.origin == math.inf
         sent = time.perf_counter()
-        robot.send(Command(np.zeros(2), np.full(6, 0.1)), sent)
+        robot.send(RobotCommand(np.zeros(2), np.full(6, 0.1)), sent)
         time.sleep(0.05)
         reading = robot.read()
         assert reading.command_stamp == sent  # the drives applied this very command
@@ -499,7 +499,7 @@ def test_the_step_computes_the_guards_speeds_in_its_own_call(live, recorded_run)
         assert np.min(apart) > 1e-6
         np.testing.assert_allclose(info["point_speeds"], apart, rtol=1e-12)
         factor = 100.0 / np.max(np.abs(command.vector()))  # over every limit
-        fast = Command.from_vector(factor * command.vector())
+        fast = RobotCommand.from_vector(factor * command.vector())
         scaled, limited = guard(fast, reading, factor * info["point_speeds"])
         alone, limited_alone = guard(fast, reading)
         assert limited and limited_alone

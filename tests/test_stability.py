@@ -167,7 +167,7 @@ def segment_draws():
     from jaxwbc.evaluate.run import DEFAULT_SEGMENTS
     from jaxwbc.sim import scenario as scenario_lib
     from jaxwbc.sim.loop import rollout
-    from jaxwbc.sim.plant import make_plant
+    from jaxwbc.sim.plants import make_plant
 
     # the evaluation's segment figure: 100 draws of seed 0, its longest-segment duration
     duration = 2.0 + max(DEFAULT_SEGMENTS) / (0.6667 * 0.6) + 3.0
@@ -330,7 +330,7 @@ def test_with_the_load_compensation_a_push_grows_into_an_oscillation(preset):
 def stress_draws():
     from jaxwbc.evaluate.run import simulate
     from jaxwbc.sim import scenario as scenario_lib
-    from jaxwbc.sim.plant import make_plant
+    from jaxwbc.sim.plants import make_plant
 
     scenario = scenario_lib.load("stress")
     keys = jax.random.split(jax.random.key(7), 6)
@@ -340,7 +340,7 @@ def stress_draws():
 
 
 def test_on_the_stress_scenario_every_draw_passes_the_energy_audit(stress_draws):
-    from jaxwbc.evaluate.run import AUDIT_TOLERANCE
+    from jaxwbc.sim.metrics import AUDIT_TOLERANCE
 
     margin = np.asarray(stress_draws.passivity_margin)
     assert np.all(margin >= -AUDIT_TOLERANCE), margin

@@ -15,6 +15,7 @@ import pytest
 
 from jaxwbc import ConfigError
 from jaxwbc.sweep import tune as tune_lib
+from jaxwbc.sweep import tune_run
 
 SPEC = tune_lib.from_dict(
     {"scenario": "straight", "duration": 1.2, "steps": 4, "randomisations": 2,
@@ -57,7 +58,7 @@ def test_loss_gradient_matches_central_differences_for_every_gain():
 
     from jaxwbc.sim import loop
     from jaxwbc.sim import scenario as scenario_lib
-    from jaxwbc.sim.plant import make_plant
+    from jaxwbc.sim.plants import make_plant
 
     # A short push and stop, so that both intentions (and so all four gains) occur.
     scenario = scenario_lib.loads(SHORT_CARRY)
@@ -130,7 +131,7 @@ def test_a_loss_over_two_plants_is_the_robust_loss_of_both_plants_runs(monkeypat
     MJX (compiling MJX here would cost minutes): the kinematic plant with a sensor that
     reads 1.5 times the force."""
     from jaxwbc import Params
-    from jaxwbc.sim import plant as plant_lib
+    from jaxwbc.sim import plants as plant_lib
 
     @jax.tree_util.register_pytree_node_class
     class StrongSensor:
@@ -185,7 +186,7 @@ def test_full_space_gradient_matches_central_differences():
     central differences on the short carry."""
     from jaxwbc.sim import loop
     from jaxwbc.sim import scenario as scenario_lib
-    from jaxwbc.sim.plant import make_plant
+    from jaxwbc.sim.plants import make_plant
 
     spec = tune_lib.from_dict({"tune": ["mass_min", "damping_max", "wheel_weight",
                                         "joint_weight", "smoothing"]})  # fmt: skip
@@ -230,7 +231,7 @@ def test_bad_tuning_specs_name_the_key(data, key):
 
 
 def test_an_interrupted_tuning_resumes_to_the_same_gains(tmp_path, monkeypatch, swept):
-    whole = tune_lib.tune(SPEC, tmp_path / "whole", sweep=swept, progress=False)
+    whole = tune_run.tune(SPEC, tmp_path / "whole", sweep=swept, progress=False)
     assert whole["loss"][-1] < whole["loss"][0]  # it does descend
     saves = []
     original = tune_lib._save_checkpoint
@@ -243,13 +244,13 @@ def test_an_interrupted_tuning_resumes_to_the_same_gains(tmp_path, monkeypatch, 
 
     monkeypatch.setattr(tune_lib, "_save_checkpoint", dying_save)
     with pytest.raises(KeyboardInterrupt):
-        tune_lib.tune(SPEC, tmp_path / "cut", progress=False)
+        tune_run.tune(SPEC, tmp_path / "cut", progress=False)
     monkeypatch.setattr(tune_lib, "_save_checkpoint", original)
-    resumed = tune_lib.tune(SPEC, tmp_path / "cut", resume=True, progress=False)
+    resumed = tune_run.tune(SPEC, tmp_path / "cut", resume=True, progress=False)
     np.testing.assert_allclose(resumed["loss"], whole["loss"], rtol=1e-12)
     for name in SPEC.tune:
         np.testing.assert_allclose(resumed["tuned"][name], whole["tuned"][name], rtol=1e-12)
-    assert set(whole["held_out"]) == {"paper_defaults", "best_sweep", "tuned"}
+    assert set(whole["held_out"]) == {"defaults", "best_sweep", "tuned"}
     assert whole["best_sweep"] == tune_lib.best_sweep(SPEC, swept)[1]
     assert (tmp_path / "whole" / "tuned_params.json").exists()
 
@@ -280,7 +281,7 @@ def test_the_evaluation_loss_gradient_matches_central_differences():
     from jaxwbc import Params
     from jaxwbc.sim import loop
     from jaxwbc.sim import scenario as scenario_lib
-    from jaxwbc.sim.plant import make_plant
+    from jaxwbc.sim.plants import make_plant
 
     scenario = scenario_lib.loads(GOAL_CARRY)
     plant = make_plant("kinematic")
@@ -332,6 +333,46 @@ def test_a_population_descends_each_start_on_its_own():
         tune_lib.from_dict({"loss": {"comfort": 1.0}})
     with pytest.raises(ConfigError, match=r"start\.beta\.high"):
         tune_lib.from_dict({"population": 4, "start": {"beta": {"low": 0.5, "high": 0.2}}})
+
+
+_SPLIT_CHILD = """
+import json, sys
+from jaxwbc import runtime
+runtime.configure(host_device_count=2)
+import jax, jax.numpy as jnp, numpy as np
+jax.config.update("jax_enable_x64", True)
+from jaxwbc.sweep import tune as tune_lib
+spec = tune_lib.from_dict(json.loads(sys.argv[1]))
+out = {}
+for way, devices in (("split", None), ("one", tuple(jax.devices()[:1]))):
+    _, base, update, optimizer, _ = tune_lib._compiled(spec, devices)
+    z = jnp.asarray(tune_lib.population_starts(spec, base))
+    z, _, values = update(z, jax.vmap(optimizer.init)(z), tune_lib._keys(spec, 0, 0, 2))
+    out[way] = {"z": np.asarray(z).tolist(), "values": np.asarray(values).tolist(),
+                "devices": len(z.sharding.device_set)}
+print(json.dumps(out))
+"""
+
+
+def test_the_starts_split_over_two_devices_take_the_steps_they_take_on_one():
+    """`jaxwbc tune` splits the population over one XLA device per core (one device runs
+    on about one core): each device descends its share, and every start's step is the
+    one it takes on a single device (to rounding: XLA vectorises a batch of one start
+    per device differently from a batch of two, 1 ulp measured)."""
+    import json
+    import subprocess
+    import sys
+
+    spec = {"scenario": "straight", "duration": 0.4, "randomisations": 2, "population": 2,
+            "tune": list(GAINS), "seed": 3}  # fmt: skip
+    result = subprocess.run([sys.executable, "-c", _SPLIT_CHILD, json.dumps(spec)],
+                            capture_output=True, text=True, timeout=600)  # fmt: skip
+    assert result.returncode == 0, result.stderr[-2000:]
+    out = json.loads(result.stdout.strip().splitlines()[-1])
+    assert (out["split"]["devices"], out["one"]["devices"]) == (2, 1)
+    np.testing.assert_allclose(out["split"]["values"], out["one"]["values"], rtol=1e-12)
+    np.testing.assert_allclose(out["split"]["z"], out["one"]["z"], rtol=1e-12, atol=1e-15)
+    assert out["split"]["z"][0] != out["split"]["z"][1]  # two starts, two steps
 
 
 @pytest.fixture(scope="module")
@@ -475,7 +516,7 @@ def test_a_tuning_with_baselines_spends_equal_compute_and_reports_restarts(tmp_p
 
     monkeypatch.setattr(tune_lib, "_compiled",
                         lambda _: (loss_fn, base, failing_update, optimizer, forward))  # fmt: skip
-    report = tune_lib.tune(spec, tmp_path, progress=False, baselines=True)
+    report = tune_run.tune(spec, tmp_path, progress=False, baselines=True)
     events = report["population"]["restarts"]
     assert len(events) == 1 and math.isnan(events[0].pop("loss"))
     assert events == [{"step": 1, "start": 1, "action": "restarted from its best"}]
@@ -494,7 +535,7 @@ def test_a_tuning_with_baselines_spends_equal_compute_and_reports_restarts(tmp_p
     rows = [line for line in (tmp_path / "comparison.md").read_text().splitlines()
             if line.startswith("| ") and not line.startswith("| method")]  # fmt: skip
     assert [row.split(" | ")[0][2:] for row in rows] == list(table)
-    assert list(table) == ["fixed", "paper_defaults", "gradient", "halton", "random", "cmaes"]
+    assert list(table) == ["fixed", "defaults", "gradient", "halton", "random", "cmaes"]
     # the gradient's pick on the held-out draws, recomputed through make_loss alone
     from jaxwbc import params_file
 

@@ -15,7 +15,7 @@ import jaxwbc
 from jaxwbc.deploy import faults as faults_lib
 from jaxwbc.deploy import speed_profile
 from jaxwbc.deploy import watchdog as watchdog_lib
-from jaxwbc.deploy.interface import Command, Reading
+from jaxwbc.deploy.interface import Reading, RobotCommand
 
 PERIOD = 1.0 / 200.0
 
@@ -54,17 +54,66 @@ def test_safe_stop_ramps_linearly_to_zero_in_the_closed_form_time():
     config = watchdog_lib.WatchdogConfig(wheel_deceleration=10.0, joint_deceleration=2.0,
                                          ramp_time_max=0.5)  # fmt: skip
     stop = watchdog_lib.SafeStop(config)
-    last = Command(np.array([4.0, -2.0]), np.array([0.3, 0, 0, 0, 0, -0.1]))
+    last = RobotCommand(np.array([4.0, -2.0]), np.array([0.3, 0, 0, 0, 0, -0.1]))
     stop.trip(1.0, last)
     assert stop.ramp_time == pytest.approx(max(4.0 / 10.0, 0.3 / 2.0))  # the wheels bound it
     for t in (1.0, 1.1, 1.3):
         np.testing.assert_allclose(stop.command(t).vector(), last.vector() * (1 - (t - 1.0) / 0.4))
     assert (stop.command(1.41).vector() == 0).all() and stop.mode == watchdog_lib.LATCHED
     assert (stop.command(5.0).vector() == 0).all()  # latched until reset
-    fast = Command(np.array([40.0, 40.0]), np.zeros(6))
+    fast = RobotCommand(np.array([40.0, 40.0]), np.zeros(6))
     stop.reset()
     stop.trip(0.0, fast)
     assert stop.ramp_time == 0.5  # the bound on the ramp's time wins over the deceleration
+
+
+def test_the_supervisor_trips_ramps_latches_and_resets_only_when_it_may():
+    """The loop's decisions, alone: a trip ramps from the last command sent (the energy
+    the drives hold only falls: each command is the last one scaled by a factor that
+    never rises), a rule is logged once per stop, the robot's own stop is called once at
+    the latch, a reset is refused while ramping or while a rule trips, and after it the
+    controller restarts from rest; the end of the run ramps as a trip does."""
+    config = watchdog_lib.WatchdogConfig(wheel_deceleration=10.0, joint_deceleration=2.0,
+                                         ramp_time_max=0.5)  # fmt: skip
+    supervisor = watchdog_lib.Supervisor(config)
+    last = RobotCommand(np.array([2.0, 1.0]), np.array([0.2, 0, 0, 0, 0, 0.0]))
+    assert supervisor.running and supervisor.take_restart() and not supervisor.take_restart()
+    stale = [("stale-wrench", "old")]
+    assert supervisor.trip(1.0, stale, last) == (True, stale)
+    assert supervisor.take_restart()  # the next step after the stop restarts from rest
+    # while stopping: the same rule again is not news, a new one is
+    both = [*stale, ("wrench-limit", "high")]
+    assert supervisor.trip(1.1, both, last) == (False, [("wrench-limit", "high")])
+    assert supervisor.reset(1.15, []) == [(1.15, "reset-refused", "", "still ramping to zero")]
+    factors, stops = [], 0
+    for t in np.arange(1.0, 1.5, 0.01):
+        command, stop_robot = supervisor.stopping_command(float(t))
+        u = command.vector()
+        factors.append(float(u[0] / last.vector()[0]))
+        np.testing.assert_allclose(u, factors[-1] * last.vector(), atol=1e-15)  # its direction
+        stops += stop_robot
+    assert np.all(np.diff(factors) <= 0) and factors[-1] == 0 and factors[0] <= 1
+    assert stops == 1 and supervisor.mode == watchdog_lib.LATCHED
+    refused = supervisor.reset(2.0, stale)
+    assert refused == [(2.0, "reset-refused", "stale-wrench", "rules still trip")]
+    assert supervisor.reset(2.1, [])[0][1] == "reset" and supervisor.running
+    assert supervisor.trip(2.2, stale, last) == (True, stale)  # logged again: a new stop
+    assert supervisor.reset(2.3, [])[0][1] == "reset-refused"  # still ramping
+    for t in (2.2, 2.5, 2.8):
+        supervisor.stopping_command(t)
+    assert supervisor.reset(3.0, [])[0][1] == "reset"
+    # the end of the run: one ramp, no reset, over once latched
+    assert supervisor.end(4.0, last) == [(4.0, "stop", "", "the end of the run: ramping to zero")]
+    assert supervisor.end(4.1, last) == [] and not supervisor.finished(4.1, PERIOD)
+    while supervisor.mode != watchdog_lib.LATCHED:
+        supervisor.stopping_command(4.5)
+    assert supervisor.finished(4.5, PERIOD)
+    assert supervisor.reset(4.6, []) == [(4.6, "reset-refused", "", "the run is ending")]
+    # an end that comes while latched is over at once
+    latched = watchdog_lib.Supervisor(config)
+    latched.trip(0.0, stale, RobotCommand.zero())  # nothing moving: latched at once
+    assert latched.mode == watchdog_lib.LATCHED and latched.end(0.1, last) == []
+    assert latched.finished(0.1, PERIOD)
 
 
 def test_watchdog_config_errors_name_the_field():
@@ -130,12 +179,12 @@ def test_speed_profile_lowers_the_box_and_the_guard_meets_every_limit(posed_mode
     np.testing.assert_allclose(profile.params(params, robot).get("joint_speed_max"), 1.0)
     guard = speed_profile.Guard(profile, params, robot)
     # the wheels at twice their limit, straight ahead: scaled by 2, direction kept
-    straight = Command(np.array([19.2, 19.2]), np.zeros(6))
+    straight = RobotCommand(np.array([19.2, 19.2]), np.zeros(6))
     guarded, limited = guard(straight, None)
     assert limited
     np.testing.assert_allclose(guarded.vector(), straight.vector() / 2)
     # wheels within their limit can still spin the base: the yaw rate bounds that
-    spin = Command(np.array([-9.0, 9.0]), np.zeros(6))
+    spin = RobotCommand(np.array([-9.0, 9.0]), np.zeros(6))
     guarded, limited = guard(spin, None)
     yaw = 0.0625 * (guarded.wheel_speeds[1] - guarded.wheel_speeds[0]) / 0.4452
     assert limited and yaw == pytest.approx(0.5)
@@ -143,7 +192,7 @@ def test_speed_profile_lowers_the_box_and_the_guard_meets_every_limit(posed_mode
     reading = _reading(0.0, 0.0)
     q = np.asarray(robot.q_home)
     reading = dataclasses.replace(reading, q_arm=q)
-    arm = Command(np.zeros(2), np.array([0.9, 0, 0, 0, 0, 0]))  # within every joint limit
+    arm = RobotCommand(np.zeros(2), np.array([0.9, 0, 0, 0, 0, 0]))  # within every joint limit
     guarded, limited = guard(arm, reading)
     model, data = posed_model(np.zeros(3), q)
     data.qvel[3:9] = guarded.joint_speeds

@@ -172,8 +172,6 @@ class Params:
         of `jaxwbc.control.load` through the stiff arm servos: 354 N at rest). The mass
         clamps are the paper's (no `load_mass_floor`). Everything else as `default`;
         keyword arguments override."""
-        import numpy as np
-
         paper = {
             "qdot_weight": np.ones(N_QDOT), "safety_arm_only": True, "adaptation": "vector",
             "load_compensation": True, "load_mass_floor": 0.0,
@@ -195,9 +193,6 @@ class Params:
         stands still on MJX without it (2e-15 N RMS at rest), and with it a 15 N push on
         the plank sets off a growing oscillation (index above 1000 N, the tank driven
         below zero; `jaxwbc.control.load` says why)."""
-        import numpy as np
-
-        from jaxwbc.control.robot import Robot
 
         radius = float(Robot.mir100_ur10e().wheel_radius)
         weight = np.concatenate([np.full(N_WHEELS, radius * radius / 2), np.ones(N_JOINTS)])

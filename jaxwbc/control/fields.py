@@ -20,6 +20,7 @@ from collections.abc import Callable
 from typing import ClassVar
 
 import jax
+import jax.numpy as jnp
 import numpy as np
 
 from jaxwbc.control.pytree import as_dtype, static_field
@@ -114,8 +115,6 @@ class ParamGroup:
     @classmethod
     def build(cls, dtype=None, **overrides):
         """`default` without the validation (for a composite that validates itself)."""
-        import jax.numpy as jnp
-
         dtype = dtype or jnp.result_type(float)
         declarations, flags = cls.declarations(), cls.flags()
         for name, value in overrides.items():

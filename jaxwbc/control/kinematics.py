@@ -324,10 +324,26 @@ def damped_pinv(J: jax.Array, threshold: float | jax.Array = PINV_THRESHOLD) -> 
     return _cholesky_solve(_cholesky(regularised), J).T
 
 
+def unicycle_from_wheels(radius, separation, left, right):
+    """(v m/s, w rad/s) of a differential drive from its wheel speeds (rad/s).
+
+    Plain arithmetic on its arguments, so that the compiled step (jax arrays) and the
+    loop's thread (host floats, where each jax scalar operation would cost a dispatch)
+    share the one formula.
+    """
+    return radius * (right + left) / 2, radius * (right - left) / separation
+
+
+def wheels_from_unicycle(radius, separation, v, omega):
+    """(left, right) rad/s of a differential drive from (v m/s, w rad/s): the inverse."""
+    return (v - omega * separation / 2) / radius, (v + omega * separation / 2) / radius
+
+
 def unicycle_velocity(robot: Robot, wheel_speeds: jax.Array) -> tuple[jax.Array, jax.Array]:
     """Forward speed v (m/s) and yaw rate w (rad/s) of the base from (w_l, w_r) (rad/s)."""
-    r, L = robot.wheel_radius, robot.wheel_separation
-    return r * (wheel_speeds[1] + wheel_speeds[0]) / 2, r * (wheel_speeds[1] - wheel_speeds[0]) / L
+    return unicycle_from_wheels(
+        robot.wheel_radius, robot.wheel_separation, wheel_speeds[0], wheel_speeds[1]
+    )
 
 
 def integrate_base(

@@ -21,6 +21,7 @@ from jaxwbc.control import qp
 from jaxwbc.control.controller import Command, Info, Observation, Params, State, init, step
 from jaxwbc.control.kinematics import point_speeds
 from jaxwbc.control.robot import Robot
+from jaxwbc.errors import ConfigError
 
 _INIT = jax.jit(init)
 
@@ -118,8 +119,6 @@ class Controller:
 
     def __init__(self, params: Params, robot: Robot, dt: float = 0.002):
         if not dt > 0:
-            from jaxwbc.errors import ConfigError
-
             raise ConfigError("dt", dt, "must be > 0 (seconds)")
         self.params = params.validate()
         self.robot = robot.validate()

@@ -1,6 +1,6 @@
 """The controller a run drives: an exported artifact, or the live `jaxwbc.step`.
 
-Both answer `step(observation, dt, reset) -> (Command, info)` on numpy arrays and say
+Both answer `step(observation, dt, reset) -> (RobotCommand, info)` on numpy arrays and say
 what they are (`describe`, written into the run's log so that `replay` can rebuild
 them). `reset` restarts the controller from `jaxwbc.init` on that observation: the
 first step of a run and the first step after a watchdog reset.
@@ -19,7 +19,8 @@ from jaxwbc import params_file
 from jaxwbc.control import controller as ctl
 from jaxwbc.control.live import Controller
 from jaxwbc.control.robot import Robot
-from jaxwbc.deploy.interface import Command
+from jaxwbc.deploy.interface import RobotCommand
+from jaxwbc.export.loader import load
 
 
 class Backend(Protocol):
@@ -31,7 +32,7 @@ class Backend(Protocol):
         """What it is, for the run's log (`replay` rebuilds it from this)."""
         ...
 
-    def step(self, obs: ctl.Observation, dt: float, reset: bool) -> tuple[Command, dict]:
+    def step(self, obs: ctl.Observation, dt: float, reset: bool) -> tuple[RobotCommand, dict]:
         """One control step: the command and the step's info (numpy); `reset` restarts
         the controller from rest on `obs`. "fault" and "oscillation_index" in the info
         feed the watchdog, "point_speeds" (tool, far end) the speed guard, where given."""
@@ -51,8 +52,6 @@ class ArtifactBackend:
     """An exported controller (`jaxwbc export`), with `params` if it is tunable."""
 
     def __init__(self, path: str | Path, params: ctl.Params | None = None):
-        from jaxwbc.export.loader import load
-
         self.path = str(path)
         self.sha256 = hashlib.sha256(Path(path).read_bytes()).hexdigest()
         self.loaded = load(path)
@@ -82,7 +81,7 @@ class ArtifactBackend:
         vector = self.loaded.pack_input(obs, dt, reset, out=self._input)
         self._state, output = self.loaded(vector, self._state, self._params)
         named = self.loaded.unpack_output(output)
-        command = Command(
+        command = RobotCommand(
             named.pop("command.wheel_speeds").astype(np.float64, copy=False),
             named.pop("command.joint_speeds").astype(np.float64, copy=False),
         )
@@ -113,7 +112,7 @@ class LiveBackend:
         info = dict(self._controller.info._asdict())
         info["point_speeds"] = self._controller.point_speeds
         return (
-            Command(np.asarray(command.wheel_speeds, np.float64),
+            RobotCommand(np.asarray(command.wheel_speeds, np.float64),
                     np.asarray(command.joint_speeds, np.float64)),
             info,
         )  # fmt: skip

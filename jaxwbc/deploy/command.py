@@ -117,7 +117,6 @@ def run_command(args: argparse.Namespace) -> int:
 
     import jax
 
-    jax.config.update("jax_enable_x64", True)
     # one call a cycle, waited for at once: dispatching it to another thread only adds a
     # hand-over to the cycle
     jax.config.update("jax_cpu_enable_async_dispatch", False)
@@ -192,9 +191,6 @@ def run_command(args: argparse.Namespace) -> int:
 
 
 def replay_command(args: argparse.Namespace) -> int:
-    import jax
-
-    jax.config.update("jax_enable_x64", True)
     from jaxwbc.deploy.replay import replay
 
     result = replay(args.log, args.params, args.artifact)

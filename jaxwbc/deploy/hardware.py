@@ -20,7 +20,7 @@ import time
 import numpy as np
 
 from jaxwbc.control.robot import Robot
-from jaxwbc.deploy.interface import Command, CommunicationError, Reading
+from jaxwbc.deploy.interface import CommunicationError, Reading, RobotCommand
 from jaxwbc.deploy.mir import MirBase
 from jaxwbc.deploy.ur import UrArm, wrench_to_world
 
@@ -64,7 +64,7 @@ class HardwareRobot:
             obstacle_velocities=np.zeros_like(self.obstacles), obstacle_mask=self.obstacle_mask,
         )  # fmt: skip
 
-    def send(self, command: Command, stamp: float) -> None:
+    def send(self, command: RobotCommand, stamp: float) -> None:
         try:
             self.base.send(command.wheel_speeds, stamp)
             if not self.arm.send(command.joint_speeds, stamp):

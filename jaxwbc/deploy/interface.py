@@ -59,21 +59,21 @@ class Reading:
 
 
 @dataclasses.dataclass(frozen=True)
-class Command:
+class RobotCommand:
     """Velocity set-points for the drives: (N_WHEELS,) and (N_JOINTS,) rad/s."""
 
     wheel_speeds: np.ndarray
     joint_speeds: np.ndarray
 
     @classmethod
-    def zero(cls) -> Command:
+    def zero(cls) -> RobotCommand:
         return cls(np.zeros(N_WHEELS), np.zeros(N_JOINTS))
 
     def vector(self) -> np.ndarray:
         return np.concatenate([self.wheel_speeds, self.joint_speeds])
 
     @classmethod
-    def from_vector(cls, vector) -> Command:
+    def from_vector(cls, vector) -> RobotCommand:
         vector = np.asarray(vector, dtype=np.float64)
         return cls(vector[:N_WHEELS].copy(), vector[N_WHEELS:].copy())
 
@@ -92,7 +92,7 @@ class RobotInterface(Protocol):
     def read(self) -> Reading:
         """The newest reading of every sensor."""
 
-    def send(self, command: Command, stamp: float) -> None:
+    def send(self, command: RobotCommand, stamp: float) -> None:
         """Hand one velocity command to the drives (`stamp`: the loop's send time)."""
 
     def stop(self) -> None:

@@ -31,6 +31,7 @@ from __future__ import annotations
 
 import math
 import multiprocessing
+import os
 import time
 from multiprocessing import shared_memory
 from pathlib import Path
@@ -38,6 +39,7 @@ from pathlib import Path
 import numpy as np
 
 from jaxwbc.errors import FileError
+from jaxwbc.mcap_log import McapLog
 
 POLL = 0.005  # s: the writer's sleep between drains of the ring
 ROW = 256  # float64 values in a ring row (a cycle's largest message has ~80)
@@ -223,9 +225,6 @@ class LogProcess:
 def _serve(path, metadata, exclusive, memory_name, capacity, pipe) -> None:
     """The child: open the log, then drain ring and pipe until told to close or the
     loop's process is gone."""
-    import os
-
-    from jaxwbc.mcap_log import McapLog
 
     # the log may fall seconds behind (the ring's capacity), the loop not one period:
     # where they share a core, the scheduler gives it to the loop

@@ -38,11 +38,18 @@ import time
 
 import numpy as np
 
+from jaxwbc.control.robot import Robot
 from jaxwbc.deploy import backend as backend_lib
 from jaxwbc.deploy import realtime as realtime_lib
 from jaxwbc.deploy import speed_profile as profile_lib
 from jaxwbc.deploy import watchdog as watchdog_lib
-from jaxwbc.deploy.interface import SENSORS, Command, CommunicationError, Reading, RobotInterface
+from jaxwbc.deploy.interface import (
+    SENSORS,
+    CommunicationError,
+    Reading,
+    RobotCommand,
+    RobotInterface,
+)
 from jaxwbc.errors import ConfigError
 
 
@@ -97,8 +104,8 @@ class CycleRecord:
     step: int
     due: float
     reading: Reading | None  # None where the read failed
-    command: Command  # as sent
-    controller_command: Command | None  # the controller's (or the held) command, if any
+    command: RobotCommand  # as sent
+    controller_command: RobotCommand | None  # the controller's (or the held) command, if any
     info: dict  # the step's info where the controller ran
     ran: bool
     reset: bool
@@ -135,12 +142,11 @@ class RealTimeLoop:
         self.watchdog = watchdog_lib.Watchdog(
             watchdog or watchdog_lib.WatchdogConfig(), self.period
         )
-        self.safe_stop = watchdog_lib.SafeStop(self.watchdog.config)
+        self.supervisor = watchdog_lib.Supervisor(self.watchdog.config)
+        self.safe_stop = self.supervisor.safe_stop
         self.profile = profile or profile_lib.PROFILES["collaborative"]
         robot_geometry = getattr(backend, "robot", None)  # an artifact's is the shipped one
         if robot_geometry is None:
-            from jaxwbc.control.robot import Robot
-
             robot_geometry = Robot.mir100_ur10e()
         self.guard = profile_lib.Guard(self.profile, backend.params, robot_geometry)
         self._last_reading = None
@@ -150,16 +156,13 @@ class RealTimeLoop:
         self._reset_requested = threading.Event()
         self._stop_requested = threading.Event()
         self.summary = RunSummary()
-        self._active_rules: set[str] = set()
-        self._stopped = False
-        self._ending: float | None = None  # when the end of the run began (its ramp)
         self._stale_at_start = False
         self.startup: dict = {}
         self.startup_warning: str | None = None
         self.on_start = lambda: None  # called after the warm-up, before the clock starts
         self._t0: float | None = None
         self._wall0 = time.time_ns()
-        self._last_sent = Command.zero()
+        self._last_sent = RobotCommand.zero()
 
     def request_reset(self) -> None:
         self._reset_requested.set()
@@ -199,7 +202,6 @@ class RealTimeLoop:
         self._t0 = time.perf_counter()
         self._wall0 = time.time_ns()
         self.watchdog.start(self._t0)
-        self._reset_next = True
         ages = self.watchdog.age_bounds().items()
         bounds = ", ".join(f"{s} {watchdog_lib._ms(b)}" for s, b in ages)
         step = self.startup["step_median"]
@@ -222,18 +224,11 @@ class RealTimeLoop:
         k = 0
         while True:
             due = self._t0 + k * self.period
-            if self._ending is None and (
-                self._stop_requested.is_set()
-                or (duration is not None and due - self._t0 >= duration)
+            if self._stop_requested.is_set() or (
+                duration is not None and due - self._t0 >= duration
             ):
-                self._ending = due
-                if self.safe_stop.mode == watchdog_lib.RUNNING:
-                    self.safe_stop.trip(due, self._last_sent)
-                    self._event(due, "stop", "", "the end of the run: ramping to zero")
-            if self._ending is not None and (
-                self.safe_stop.mode == watchdog_lib.LATCHED
-                or due - self._ending > self.safe_stop.config.ramp_time_max + self.period
-            ):
+                self._events(self.supervisor.end(due, self._last_sent))
+            if self.supervisor.finished(due, self.period):
                 return
             delay = due - time.perf_counter()
             if delay > SPIN:
@@ -337,18 +332,19 @@ class RealTimeLoop:
         trips = self.watchdog.check(t_read, reading)
         if self._reset_requested.is_set():
             self._reset_requested.clear()
-            self._try_reset(t_read, trips)
+            events = self.supervisor.reset(t_read, trips)
+            self.summary.resets += sum(kind == "reset" for _, kind, _, _ in events)
+            self._events(events)
         ran = reset = False
         controller_command = None
         limited = False
         info = {}
-        if self.safe_stop.mode == watchdog_lib.RUNNING and not trips and reading is None:
+        if self.supervisor.running and not trips and reading is None:
             controller_command = self._last_sent  # a read failed: hold until comm-loss trips
-        elif self.safe_stop.mode == watchdog_lib.RUNNING and not trips:
+        elif self.supervisor.running and not trips:
             obs = backend_lib.observation(reading, t_read - self._t0)
-            reset = self._reset_next
+            reset = self.supervisor.take_restart()
             controller_command, info = self.backend.step(obs, self.period, reset)
-            self._reset_next = False
             ran = True
             finite = bool(np.isfinite(controller_command.vector()).all())
             self.watchdog.note_controller(
@@ -361,19 +357,19 @@ class RealTimeLoop:
         t_control = time.perf_counter()
         if trips:
             self._trip(t_control, trips)
-        if self.safe_stop.mode == watchdog_lib.RUNNING:
+        if self.supervisor.running:
             # the step's own speeds where it ran (one call a cycle); a held command's anew
             speeds = info.get("point_speeds") if ran else None
             command, limited = self.guard(controller_command, reading or self._last_reading,
                                           speeds)  # fmt: skip
             self.summary.speed_limited += limited
         else:
-            command = self.safe_stop.command(t_control)
-            if self.safe_stop.mode == watchdog_lib.LATCHED and not self._stopped:
+            command, stop_robot = self.supervisor.stopping_command(t_control)
+            if stop_robot:
                 self._robot_stop()
         if not np.isfinite(command.vector()).all():  # cannot happen; counted if it did
             self.summary.non_finite_sent += 1
-            command = Command.zero()
+            command = RobotCommand.zero()
         stamp = time.perf_counter()
         try:
             self.robot.send(command, stamp)
@@ -395,35 +391,14 @@ class RealTimeLoop:
         return missed
 
     def _trip(self, now: float, trips) -> None:
-        was_running = self.safe_stop.mode == watchdog_lib.RUNNING
-        if was_running:
-            self.safe_stop.trip(now, self._last_sent)
+        stopped_now, logged = self.supervisor.trip(now, trips, self._last_sent)
+        if stopped_now:
             self.watchdog.clear_counts()
-            self._stopped = False
-            self._reset_next = True
-        for rule, detail in trips:
-            if was_running or rule not in self._active_rules:
-                self.summary.trips.append((now - self._t0, rule, detail))
-                self._event(now, "trip", rule, detail)
-        self._active_rules = {rule for rule, _ in trips}
-
-    def _try_reset(self, now: float, trips) -> None:
-        if self.safe_stop.mode == watchdog_lib.RUNNING:
-            return
-        if self._ending is not None or self.safe_stop.mode != watchdog_lib.LATCHED:
-            why = "the run is ending" if self._ending is not None else "still ramping to zero"
-            self._event(now, "reset-refused", "", why)
-            return
-        if trips:
-            self._event(now, "reset-refused", ",".join(r for r, _ in trips), "rules still trip")
-            return
-        self.safe_stop.reset()
-        self._active_rules = set()
-        self.summary.resets += 1
-        self._event(now, "reset", "", "latch cleared; the controller restarts from rest")
+        for rule, detail in logged:
+            self.summary.trips.append((now - self._t0, rule, detail))
+            self._event(now, "trip", rule, detail)
 
     def _robot_stop(self) -> None:
-        self._stopped = True
         try:
             self.robot.stop()
         except Exception as error:  # a stop that fails is an event, never the end of the loop
@@ -435,7 +410,7 @@ class RealTimeLoop:
         if self._t0 is not None:
             self._event(now, "end", "", f"{self.summary.steps} steps, {self.summary.missed} missed")
         for what, action in (
-            ("send", lambda: self.robot.send(Command.zero(), time.perf_counter())),
+            ("send", lambda: self.robot.send(RobotCommand.zero(), time.perf_counter())),
             ("stop", self._robot_stop),
             ("close", self.robot.close),
         ):
@@ -450,6 +425,10 @@ class RealTimeLoop:
 
     def _time_ns(self, stamp: float) -> int:
         return self._wall0 + round((stamp - self._t0) * 1e9)
+
+    def _events(self, events) -> None:
+        for event in events:
+            self._event(*event)
 
     def _event(self, stamp: float, kind: str, rule: str, detail: str) -> None:
         if self.log is not None and self._t0 is not None:
@@ -474,7 +453,7 @@ class RealTimeLoop:
             "step": r.step, "wheel_speeds": r.command.wheel_speeds,
             "joint_speeds": r.command.joint_speeds,
         })  # fmt: skip
-        message = {"step": r.step, "mode": self.safe_stop.mode, "ran": r.ran, "reset": r.reset,
+        message = {"step": r.step, "mode": self.supervisor.mode, "ran": r.ran, "reset": r.reset,
                    "speed_limited": r.limited}  # fmt: skip
         if r.controller_command is not None:
             message["controller_command"] = {

@@ -24,24 +24,26 @@ import time
 
 import numpy as np
 
+from jaxwbc.control import kinematics
 from jaxwbc.control.robot import Robot
 
 
 def twist_from_wheels(robot: Robot, wheel_speeds) -> tuple[float, float]:
-    """(v m/s, omega rad/s) of a differential drive from (left, right) rad/s.
-
-    The host-float twin of `kinematics.unicycle_velocity`: it runs on the loop's thread
-    every period, where jax scalar operations would each cost a dispatch.
-    """
-    r, L = float(robot.wheel_radius), float(robot.wheel_separation)
+    """(v m/s, omega rad/s) of a differential drive from (left, right) rad/s, in host
+    floats: it runs on the loop's thread every period."""
     left, right = (float(w) for w in wheel_speeds)
-    return r * (right + left) / 2, r * (right - left) / L
+    return kinematics.unicycle_from_wheels(
+        float(robot.wheel_radius), float(robot.wheel_separation), left, right
+    )
 
 
 def wheels_from_twist(robot: Robot, v: float, omega: float) -> np.ndarray:
     """(left, right) rad/s of a differential drive from (v, omega)."""
-    r, L = float(robot.wheel_radius), float(robot.wheel_separation)
-    return np.array([(v - omega * L / 2) / r, (v + omega * L / 2) / r])
+    return np.array(
+        kinematics.wheels_from_unicycle(
+            float(robot.wheel_radius), float(robot.wheel_separation), v, omega
+        )
+    )
 
 
 class MirBase:

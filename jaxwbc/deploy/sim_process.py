@@ -35,7 +35,7 @@ from multiprocessing import shared_memory
 import numpy as np
 
 from jaxwbc.control.robot import N_JOINTS, N_WHEELS
-from jaxwbc.deploy.interface import Command, CommunicationError, Reading
+from jaxwbc.deploy.interface import CommunicationError, Reading, RobotCommand
 
 _R_SEQ, _R_WRENCH, _R_BASE, _R_Q = 0, slice(1, 7), slice(7, 10), slice(10, 16)
 _R_STAMPS = {"wrench": 16, "joints": 17, "base": 18}
@@ -118,7 +118,7 @@ class SimRobotProcess:
             obstacle_velocities=self._obstacle_velocities, obstacle_mask=self._obstacle_mask,
         )  # fmt: skip
 
-    def send(self, command: Command, stamp: float) -> None:
+    def send(self, command: RobotCommand, stamp: float) -> None:
         if self._block[_R_LOST]:
             raise CommunicationError("simulated: connection lost")
         with self._command_lock:
@@ -172,7 +172,7 @@ def _serve(scenario: str, options: dict, memory_name: str, pipe) -> None:
             stamp = float(block[_C_STAMP])
             command_seq[0] = seq
             try:
-                robot.send(Command.from_vector(vector), stamp)
+                robot.send(RobotCommand.from_vector(vector), stamp)
             except CommunicationError:
                 pass  # the reading below says the link is lost
         try:

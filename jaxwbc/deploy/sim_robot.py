@@ -36,8 +36,10 @@ import numpy as np
 from jaxwbc.control.robot import N_JOINTS, Robot
 from jaxwbc.deploy import faults as faults_lib
 from jaxwbc.deploy import realtime
-from jaxwbc.deploy.interface import Command, CommunicationError, Reading
+from jaxwbc.deploy.interface import CommunicationError, Reading, RobotCommand
 from jaxwbc.errors import ConfigError
+from jaxwbc.sim import operator as operator_lib
+from jaxwbc.sim import scenario as scenario_lib
 
 HISTORY = 2048  # sensor samples kept for the latency model (4 s at 2 ms)
 _BASE = 3
@@ -61,7 +63,6 @@ def _physics_inputs(robot, operator, start, carry, inputs, *, operator_model: st
     carry, which stays on the device: a call moves two small arrays, not a pytree.
     """
     from jaxwbc.sim import mjx_plant
-    from jaxwbc.sim import operator as operator_lib
 
     n = _BASE + N_JOINTS
     qpos, rest = inputs[:n], inputs[n:]
@@ -113,8 +114,6 @@ class SimRobot:
         import mujoco
 
         from jaxwbc.sim import model as model_lib
-        from jaxwbc.sim import operator as operator_lib
-        from jaxwbc.sim import scenario as scenario_lib
 
         check_delays(latency=latency, jitter=jitter)
         if not command_timeout > 0:
@@ -163,7 +162,7 @@ class SimRobot:
         )  # fmt: skip
         self._lock = threading.Lock()
         self._history: collections.deque[_Sample] = collections.deque(maxlen=HISTORY)
-        self._command = Command.zero()
+        self._command = RobotCommand.zero()
         self._command_stamp = float("nan")
         self._command_received = -np.inf
         self._events: list[tuple[float, str]] = []
@@ -211,7 +210,7 @@ class SimRobot:
             obstacle_mask=np.asarray(self.scenario.obstacle_mask),
         )
 
-    def send(self, command: Command, stamp: float) -> None:
+    def send(self, command: RobotCommand, stamp: float) -> None:
         now = time.perf_counter()
         if self._active("comm-loss", now):
             raise CommunicationError("simulated: connection lost")
@@ -225,7 +224,7 @@ class SimRobot:
 
     def stop(self) -> None:
         with self._lock:
-            self._command = Command.zero()
+            self._command = RobotCommand.zero()
 
     def close(self) -> None:
         self._running.clear()
@@ -277,7 +276,7 @@ class SimRobot:
         with self._lock:
             command = self._command
             if now - self._command_received > self.command_timeout:
-                command = Command.zero()  # the drives' own timeout
+                command = RobotCommand.zero()  # the drives' own timeout
             command_stamp = self._command_stamp
         velocity = np.zeros(6)
         mujoco.mj_objectVelocity(self.model, data, mujoco.mjtObj.mjOBJ_SITE, self._end, velocity, 0)

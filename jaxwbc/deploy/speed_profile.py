@@ -29,9 +29,9 @@ import functools
 import jax
 import numpy as np
 
-from jaxwbc.control.kinematics import point_speeds
+from jaxwbc.control.kinematics import point_speeds, unicycle_from_wheels
 from jaxwbc.control.robot import N_JOINTS, N_WHEELS
-from jaxwbc.deploy.interface import Command
+from jaxwbc.deploy.interface import RobotCommand
 from jaxwbc.errors import ConfigError
 
 
@@ -98,15 +98,16 @@ class Guard:
         # the geometry compiled in: a call passes three small arrays, not the Robot pytree
         self._point_speeds = jax.jit(functools.partial(point_speeds, robot))
 
-    def ratio(self, command: Command, reading, speeds=None) -> float:
+    def ratio(self, command: RobotCommand, reading, speeds=None) -> float:
         """How far over its limits the command is (<= 1: within them). `speeds`: the
         command's (tool, far end) speeds at the reading's pose, where the controller's
         compiled step computed them with the command; else computed here."""
         u = command.vector()
         ratio = float(np.max(np.abs(u) / self.drive_limits))
-        r, L = float(self.robot.wheel_radius), float(self.robot.wheel_separation)
         if self.profile.yaw_rate is not None:
-            yaw = r * (u[1] - u[0]) / L
+            _, yaw = unicycle_from_wheels(
+                float(self.robot.wheel_radius), float(self.robot.wheel_separation), u[0], u[1]
+            )
             ratio = max(ratio, abs(yaw) / self.profile.yaw_rate)
         if self._cartesian and (reading is not None or speeds is not None):
             if speeds is None:
@@ -117,9 +118,9 @@ class Guard:
                     ratio = max(ratio, float(speed) / limit)
         return ratio
 
-    def __call__(self, command: Command, reading, speeds=None) -> tuple[Command, bool]:
+    def __call__(self, command: RobotCommand, reading, speeds=None) -> tuple[RobotCommand, bool]:
         """The command scaled as a whole to meet every limit; True if it was scaled."""
         ratio = self.ratio(command, reading, speeds)
         if ratio <= 1.0 + 1e-9:
             return command, False
-        return Command.from_vector(command.vector() / ratio), True
+        return RobotCommand.from_vector(command.vector() / ratio), True

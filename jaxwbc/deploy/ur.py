@@ -51,7 +51,9 @@ import jax
 import jax.numpy as jnp
 import numpy as np
 
+from jaxwbc.control import kinematics
 from jaxwbc.control.robot import Robot
+from jaxwbc.deploy.interface import CommunicationError
 from jaxwbc.errors import UserError
 
 INSTALL_HINT = "the UR10e adapter needs ur_rtde: pip install 'jaxwbc[robot]'"
@@ -82,8 +84,6 @@ def wrench_to_world(robot: Robot, base_pose, q_arm, ur_wrench, tcp_in_flange=Non
 
 @jax.jit
 def _wrench_to_world(robot: Robot, base_pose, q_arm, ur_wrench, tcp):
-    from jaxwbc.control import kinematics
-
     # the arm base is the base frame turned by yaw_base_arm: a rotation about z by both
     R_world_arm = kinematics.rot_z(base_pose[2] + robot.yaw_base_arm)
     p_tool, R_world_tool = kinematics.tool_pose(robot, base_pose, q_arm)
@@ -126,8 +126,6 @@ class UrArm:
 
     def read(self) -> tuple[np.ndarray, np.ndarray, float]:
         """(q (6,) rad, UR wrench (6,), perf_counter s of the sample; see the docstring)."""
-        from jaxwbc.deploy.interface import CommunicationError
-
         controller_time = self.receive.getTimestamp()
         if controller_time != self._controller_time:
             self._controller_time, self._sample_stamp = controller_time, time.perf_counter()
@@ -164,6 +162,4 @@ class UrArm:
             except RuntimeError as error:  # ur_rtde's error on a lost connection
                 errors.append(str(error))
         if errors:
-            from jaxwbc.deploy.interface import CommunicationError
-
             raise CommunicationError("UR10e close: " + "; ".join(errors))

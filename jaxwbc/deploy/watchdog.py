@@ -40,7 +40,8 @@ drive reaching zero at the same instant, in T = min(max_i |u_i| / a_i, `ramp_tim
 (a_i the wheel or joint deceleration): the motion keeps its direction while it stops,
 and no drive decelerates faster than its bound unless that bound cannot meet
 `ramp_time_max`. Then the robot's own stop, and the latch: zero commands until `reset`,
-which is refused while any rule still trips.
+which is refused while any rule still trips. `Supervisor` makes these decisions for the
+loop (`jaxwbc.deploy.loop`), which only reads, steps, sends and logs what it answers.
 """
 
 from __future__ import annotations
@@ -54,7 +55,7 @@ import numpy as np
 
 from jaxwbc.control import oscillation
 from jaxwbc.control.robot import N_WHEELS
-from jaxwbc.deploy.interface import SENSORS, Command, Reading
+from jaxwbc.deploy.interface import SENSORS, Reading, RobotCommand
 from jaxwbc.errors import ConfigError
 
 RULES = (
@@ -272,11 +273,11 @@ class SafeStop:
     def __init__(self, config: WatchdogConfig):
         self.config = config
         self.mode = RUNNING
-        self._from = Command.zero().vector()
+        self._from = RobotCommand.zero().vector()
         self._start = 0.0
         self.ramp_time = 0.0
 
-    def trip(self, now: float, last_sent: Command) -> None:
+    def trip(self, now: float, last_sent: RobotCommand) -> None:
         """Start the ramp from the last command sent (no-op when already stopping)."""
         if self.mode != RUNNING:
             return
@@ -287,15 +288,104 @@ class SafeStop:
         self._from, self._start = u, now
         self.mode = RAMPING if self.ramp_time > 0 else LATCHED
 
-    def command(self, now: float) -> Command:
+    def command(self, now: float) -> RobotCommand:
         """What to send while stopping: the ramp, then zeros."""
         if self.mode == RAMPING:
             fraction = 1.0 - (now - self._start) / self.ramp_time
             if fraction <= 0.0:
                 self.mode = LATCHED
             else:
-                return Command.from_vector(fraction * self._from)
-        return Command.zero()
+                return RobotCommand.from_vector(fraction * self._from)
+        return RobotCommand.zero()
 
     def reset(self) -> None:
         self.mode = RUNNING
+
+
+Event = tuple[float, str, str, str]
+"""(clock s, kind, rule, detail): one `/jaxwbc/event` of the run's log."""
+
+
+class Supervisor:
+    """What a run does about trips, resets and its end: every decision between the
+    watchdog's rules and the command sent, as a state machine of host values with no
+    clock, robot or log of its own. The loop asks it and carries out what it answers
+    (the events to log, a robot stop to call), so that each decision is tested alone.
+
+    - `trip`: the first trip while running starts `SafeStop`'s ramp from the last command
+      sent; a rule is logged when it trips the run, or newly while already stopping.
+    - `stopping_command`: the ramp, then zeros; the robot's own stop once it latches.
+    - `reset`: the latch is cleared only when latched, not ending and no rule trips; the
+      controller then restarts from rest (`take_restart`), as at the start of a run.
+    - `end`: the end of the run ramps to zero as a trip does; the run is over once
+      latched, or one period past the longest ramp.
+    """
+
+    def __init__(self, config: WatchdogConfig):
+        self.safe_stop = SafeStop(config)
+        self.active_rules: set[str] = set()
+        self.ending: float | None = None  # when the end of the run began (its ramp)
+        self.robot_stopped = False  # since the last latch
+        self._restart = True  # the controller's next step restarts it from rest
+
+    @property
+    def running(self) -> bool:
+        return self.safe_stop.mode == RUNNING
+
+    @property
+    def mode(self) -> str:
+        return self.safe_stop.mode
+
+    def take_restart(self) -> bool:
+        """Whether the controller's step now restarts it from rest (then no longer)."""
+        restart, self._restart = self._restart, False
+        return restart
+
+    def trip(self, now: float, trips, last_sent: RobotCommand) -> tuple[bool, list]:
+        """(whether this stopped a running controller, the [(rule, detail)] to log)."""
+        stopped_now = self.running
+        if stopped_now:
+            self.safe_stop.trip(now, last_sent)
+            self.robot_stopped, self._restart = False, True
+        logged = [(rule, detail) for rule, detail in trips
+                  if stopped_now or rule not in self.active_rules]  # fmt: skip
+        self.active_rules = {rule for rule, _ in trips}
+        return stopped_now, logged
+
+    def stopping_command(self, now: float) -> tuple[RobotCommand, bool]:
+        """(what to send while stopped, whether to call the robot's own stop now)."""
+        command = self.safe_stop.command(now)
+        stop_robot = self.safe_stop.mode == LATCHED and not self.robot_stopped
+        self.robot_stopped |= stop_robot
+        return command, stop_robot
+
+    def reset(self, now: float, trips) -> list[Event]:
+        """A reset asked for at `now` with `trips` the rules tripping then: the events."""
+        if self.running:
+            return []
+        if self.ending is not None or self.safe_stop.mode != LATCHED:
+            why = "the run is ending" if self.ending is not None else "still ramping to zero"
+            return [(now, "reset-refused", "", why)]
+        if trips:
+            return [(now, "reset-refused", ",".join(r for r, _ in trips), "rules still trip")]
+        self.safe_stop.reset()
+        self.active_rules = set()
+        return [(now, "reset", "", "latch cleared; the controller restarts from rest")]
+
+    def end(self, now: float, last_sent: RobotCommand) -> list[Event]:
+        """The end of the run begins at `now` (once): the ramp to zero, if running."""
+        if self.ending is not None:
+            return []
+        self.ending = now
+        if not self.running:
+            return []
+        self.safe_stop.trip(now, last_sent)
+        self.robot_stopped = False
+        return [(now, "stop", "", "the end of the run: ramping to zero")]
+
+    def finished(self, now: float, period: float) -> bool:
+        """Whether the run, ending, is over at `now`."""
+        return self.ending is not None and (
+            self.safe_stop.mode == LATCHED
+            or now - self.ending > self.safe_stop.config.ramp_time_max + period
+        )

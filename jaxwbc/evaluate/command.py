@@ -5,7 +5,7 @@ from __future__ import annotations
 import argparse
 
 from jaxwbc.evaluate.run import PRESETS
-from jaxwbc.sim.plant import PLANTS
+from jaxwbc.sim.plants import PLANTS
 
 
 def add_parser(add_command) -> None:
@@ -34,9 +34,6 @@ def add_parser(add_command) -> None:
 
 
 def run(args: argparse.Namespace) -> int:
-    import jax
-
-    jax.config.update("jax_enable_x64", True)
     from jaxwbc.errors import ConfigError
     from jaxwbc.evaluate import run as run_lib
 

@@ -45,12 +45,22 @@ import json
 import time
 from pathlib import Path
 
+import jax
+import jax.numpy as jnp
 import numpy as np
 
 from jaxwbc import files, params_file, provenance, tables
 from jaxwbc.control import oscillation
+from jaxwbc.control.controller import Params
 from jaxwbc.errors import ConfigError
+from jaxwbc.evaluate import plots, segments
 from jaxwbc.evaluate.bootstrap import paired_ratio
+from jaxwbc.sim import operator as operator_lib
+from jaxwbc.sim import scenario as scenario_lib
+from jaxwbc.sim.batch import batched, draw_keys, padded_indices
+from jaxwbc.sim.loop import rollout
+from jaxwbc.sim.metrics import AUDIT_TOLERANCE
+from jaxwbc.sim.plants import PLANTS, make_plant
 
 PRESETS = ("default", "paper", "paper_twist")
 DEFAULT_SPEC = """
@@ -76,9 +86,6 @@ _SCENARIO_KEYS = {"name", "operator", "duration", "sensor_delay"}
 
 def load_spec(path: str | Path | None) -> dict:
     """The validated spec (a dict) from a file, or the default one."""
-    from jaxwbc.sim import operator as operator_lib
-    from jaxwbc.sim.plant import PLANTS
-
     source = "default evaluation spec" if path is None else str(path)
     text = DEFAULT_SPEC if path is None else files.read_text(path, "evaluation spec")
     data = files.parse_toml(text, source)
@@ -120,8 +127,6 @@ def _lengths(top, default: bool) -> list[float]:
 
 def controllers(preset: str, params_files=(), dtype=None) -> dict:
     """{name: Params}: fixed, variable, and one per parameter file (validated)."""
-    from jaxwbc.control.controller import Params
-
     base = {"default": Params.default, "paper": Params.paper, "paper_twist": Params.paper_twist}[
         preset
     ](dtype)
@@ -135,8 +140,6 @@ def controllers(preset: str, params_files=(), dtype=None) -> dict:
 
 
 def _scenario(entry: dict):
-    from jaxwbc.sim import scenario as scenario_lib
-
     return scenario_lib.load(
         entry["name"], operator_model=entry["operator"], duration=entry["duration"],
         sensor_delay=entry.get("sensor_delay"),
@@ -145,11 +148,6 @@ def _scenario(entry: dict):
 
 def simulate(scenario, plant, named_params: dict, keys, devices=None):
     """(Metrics, hand-force log, far-end speed log) with leading axes (controller, draw)."""
-    import jax
-    import jax.numpy as jnp
-
-    from jaxwbc.sim.batch import batched
-    from jaxwbc.sim.loop import rollout
 
     names = list(named_params)
     stacked = jax.tree.map(lambda *leaves: jnp.stack(leaves), *named_params.values())
@@ -158,8 +156,7 @@ def simulate(scenario, plant, named_params: dict, keys, devices=None):
     draws = jnp.tile(keys, c)
     devices = jax.devices() if devices is None else devices
     total = c * d
-    padded = -(-total // len(devices)) * len(devices)
-    index = np.minimum(np.arange(padded), total - 1)
+    index = padded_indices(0, total, total, devices)
     params = jax.tree.map(lambda x: x[index], params)
     draws = draws[index]
 
@@ -190,9 +187,6 @@ def evaluate(spec: dict, out: str | Path, params_files=(), progress: bool = True
 def evaluate_controllers(spec: dict, out: str | Path, named: dict, *, progress=True) -> dict:
     """`evaluate` with the controllers given ({name: Params}, one of them "fixed", the
     baseline of every ratio; "ratio" is the "variable" one's when there is one)."""
-    import jax
-
-    from jaxwbc.sim.plant import make_plant
 
     if "fixed" not in named:
         raise ConfigError("controllers", sorted(named), "must include 'fixed', the baseline")
@@ -202,11 +196,10 @@ def evaluate_controllers(spec: dict, out: str | Path, named: dict, *, progress=T
     provenance.record(out, "evaluate", spec_text=json.dumps(spec, sort_keys=True),
                       controllers=list(named), devices=len(jax.devices()))  # fmt: skip
     plant = make_plant(spec["plant"])
-    root = jax.random.key(spec["seed"])
     report, rows, traces, stability = {}, [], {}, {}
     for s, scenario in enumerate(scenarios):
         began = time.perf_counter()
-        keys = jax.random.split(jax.random.fold_in(root, s), spec["draws"])
+        keys = draw_keys(spec["seed"], s, count=spec["draws"])
         metrics, force, speed = simulate(scenario, plant, named, keys)
         columns = scalar_columns(metrics)
         report[scenario.name] = _scenario_report(columns, list(named), spec)
@@ -229,12 +222,9 @@ def evaluate_controllers(spec: dict, out: str | Path, named: dict, *, progress=T
     files.atomic_write(out / "report.json", json.dumps(report, indent=1, default=_number))
     files.atomic_write(out / "stability.json", json.dumps(stability, indent=1, default=_number))
     files.atomic_write(out / "report.md", markdown(report, spec, stability))
-    from jaxwbc.evaluate import plots
 
     plots.write_all(out / "figures", traces, list(named))
     if spec.get("segment_lengths") and "variable" in named:
-        from jaxwbc.evaluate import segments
-
         began = time.perf_counter()
         result = segments.benefit_vs_segment(
             named, spec["segment_lengths"], spec["draws"], spec["seed"], spec["plant"]
@@ -252,9 +242,6 @@ OSCILLATION_SECONDS = oscillation.SUSTAINED_SECONDS
 """A draw oscillates when the oscillation index stays above its threshold this long..."""
 EFFORT_BLOWUP = 2.0
 """... or when its effort impulse is more than this many times the fixed admittance's."""
-AUDIT_TOLERANCE = 0.05
-"""J: the energy audit's slack for the discretisation of the tank's rotation work and,
-on MJX, the plank's kinetic energy between the hand and the sensor (`sim.metrics`)."""
 
 
 def stability_report(columns: dict, names: list[str]) -> dict:

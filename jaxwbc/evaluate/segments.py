@@ -15,7 +15,15 @@ from __future__ import annotations
 
 from pathlib import Path
 
+import jax
+import jax.numpy as jnp
 import numpy as np
+
+from jaxwbc.evaluate.bootstrap import paired_ratio
+from jaxwbc.sim import scenario as scenario_lib
+from jaxwbc.sim.batch import batched, draw_keys, padded_indices
+from jaxwbc.sim.loop import rollout
+from jaxwbc.sim.plants import make_plant
 
 SEGMENT = """
 name = "segment"
@@ -37,14 +45,6 @@ START_X = 3.45  # m: the far end's start ahead of the wheel axis (q_home)
 
 def benefit_vs_segment(named: dict, lengths, draws: int, seed: int, plant_name: str) -> dict:
     """{"lengths", "durations", "time_constant", "ratio", "ci_low", "ci_high"}."""
-    import jax
-    import jax.numpy as jnp
-
-    from jaxwbc.evaluate.bootstrap import paired_ratio
-    from jaxwbc.sim import scenario as scenario_lib
-    from jaxwbc.sim.batch import batched
-    from jaxwbc.sim.loop import rollout
-    from jaxwbc.sim.plant import make_plant
 
     speed = 0.6
     duration = 2.0 + max(lengths) / (0.6667 * speed) + 3.0
@@ -54,13 +54,12 @@ def benefit_vs_segment(named: dict, lengths, draws: int, seed: int, plant_name: 
     names = ["fixed", "variable"]
     stacked_params = jax.tree.map(lambda *x: jnp.stack(x), *(named[n] for n in names))
     stacked_scenarios = jax.tree.map(lambda *x: jnp.stack(x), *scenarios)
-    keys = jax.random.split(jax.random.key(seed), draws)
+    keys = draw_keys(seed, count=draws)
     s, c, d = len(lengths), len(names), draws
     index = np.stack(np.meshgrid(np.arange(s), np.arange(c), np.arange(d), indexing="ij"), -1)
     index = index.reshape(-1, 3)
     devices = jax.devices()
-    padded = -(-len(index) // len(devices)) * len(devices)
-    index = index[np.minimum(np.arange(padded), len(index) - 1)]
+    index = index[padded_indices(0, len(index), len(index), devices)]
     batch = (
         jax.tree.map(lambda x: x[index[:, 0]], stacked_scenarios),
         jax.tree.map(lambda x: x[index[:, 1]], stacked_params),

@@ -25,7 +25,8 @@ from jaxwbc.sim.kinematic_plant import KinematicPlant
 from jaxwbc.sim.loop import Carry, Log, advance, finish, rollout, start
 from jaxwbc.sim.metrics import Metrics
 from jaxwbc.sim.operator import Operator
-from jaxwbc.sim.plant import DEFAULT_PLANT, PLANTS, Plant, Sense, make_plant
+from jaxwbc.sim.plant import Plant, Sense
+from jaxwbc.sim.plants import DEFAULT_PLANT, PLANTS, make_plant
 from jaxwbc.sim.scenario import BUILTIN, Scenario
 from jaxwbc.sim.scenario import builtin as builtin_scenario
 from jaxwbc.sim.scenario import load as load_scenario

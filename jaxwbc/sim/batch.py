@@ -1,4 +1,5 @@
-"""Batching a function over a leading axis, split over the local XLA devices."""
+"""Batching a function over a leading axis, split over the local XLA devices: the
+batch's lanes padded to the devices, and the operator draws' keys of each setting."""
 
 from __future__ import annotations
 
@@ -22,12 +23,48 @@ def batched(fn, devices=None):
         >>> run = batched(lambda p: rollout(scenario, p, plant))  # doctest: +SKIP
         >>> metrics, log = run(batch_of_params)  # doctest: +SKIP
     """
+    return split_over(jax.vmap(fn), devices)
+
+
+def split_over(fn, devices=None, whole=()):
+    """`jit` of `fn`, a function of batches (leading axis) that returns batches, with the
+    batch split over `devices` (`shard_map`, as `batched` says): each device runs `fn` on
+    its share. The arguments at the positions `whole` go whole to every device (the
+    operator draws that every setting of a batch shares). The batch size must be a
+    multiple of the device count; with one device this is `jit(fn)`."""
     devices = jax.devices() if devices is None else list(devices)
-    vmapped = jax.vmap(fn)
     if len(devices) == 1:
-        return jax.jit(vmapped)
+        return jax.jit(fn)
     mesh = Mesh(np.asarray(devices), ("batch",))
-    spec = PartitionSpec("batch")
-    return jax.jit(
-        jax.shard_map(vmapped, mesh=mesh, in_specs=spec, out_specs=spec, check_vma=False)
-    )
+
+    def call(*args):
+        specs = tuple(PartitionSpec() if i in whole else PartitionSpec("batch")
+                      for i in range(len(args)))  # fmt: skip
+        return jax.shard_map(fn, mesh=mesh, in_specs=specs, out_specs=PartitionSpec("batch"),
+                             check_vma=False)(*args)  # fmt: skip
+
+    return jax.jit(call)
+
+
+def devices_for(batch: int, devices=None) -> list:
+    """The most of `devices` (default: the local ones) that split `batch` evenly."""
+    devices = jax.devices() if devices is None else list(devices)
+    return devices[: max(k for k in range(1, len(devices) + 1) if batch % k == 0)]
+
+
+def padded_indices(first: int, count: int, end: int, devices) -> np.ndarray:
+    """The items `first`, `first + 1`, ... of a batch of `count`, rounded up to a multiple
+    of the devices (`batched` splits evenly), the extra lanes copies of item `end - 1`:
+    one compiled function serves every batch; the caller drops the copies' results."""
+    lanes = -(-count // len(devices)) * len(devices)
+    return np.minimum(np.arange(first, first + lanes), end - 1)
+
+
+def draw_keys(seed: int, *streams, count: int):
+    """`count` PRNG keys of the stream `streams` (ints, traced or not) of `seed`: each
+    stream is folded into the seed's key in turn, so every setting, scenario or purpose
+    draws its own operators, the same in every run."""
+    key = jax.random.key(seed)
+    for stream in streams:
+        key = jax.random.fold_in(key, stream)
+    return jax.random.split(key, count)

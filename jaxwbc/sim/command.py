@@ -4,7 +4,7 @@ from __future__ import annotations
 
 import argparse
 
-from jaxwbc.sim.plant import DEFAULT_PLANT, PLANTS
+from jaxwbc.sim.plants import DEFAULT_PLANT, PLANTS
 
 LABELS = ("variable", "fixed")
 
@@ -50,8 +50,6 @@ def run(args: argparse.Namespace) -> int:
     from pathlib import Path
 
     import jax
-
-    jax.config.update("jax_enable_x64", True)
     import jax.numpy as jnp
     import numpy as np
     from tqdm import tqdm
@@ -59,10 +57,10 @@ def run(args: argparse.Namespace) -> int:
     import jaxwbc
     from jaxwbc import files
     from jaxwbc.control.oscillation import DETECTION_THRESHOLD
-    from jaxwbc.evaluate.run import AUDIT_TOLERANCE
     from jaxwbc.sim import loop
     from jaxwbc.sim import scenario as scenario_lib
-    from jaxwbc.sim.plant import make_plant
+    from jaxwbc.sim.metrics import AUDIT_TOLERANCE
+    from jaxwbc.sim.plants import make_plant
 
     scenario = scenario_lib.load(args.scenario)
     plant = make_plant(args.plant)

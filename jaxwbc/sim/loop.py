@@ -30,7 +30,8 @@ from jaxwbc.control.robot import N_QDOT, Robot
 from jaxwbc.sim import metrics as metrics_lib
 from jaxwbc.sim import operator as operator_lib
 from jaxwbc.sim.metrics import Metrics
-from jaxwbc.sim.plant import DEFAULT_PLANT, Plant, PlantState, make_plant
+from jaxwbc.sim.plant import Plant, PlantState
+from jaxwbc.sim.plants import DEFAULT_PLANT, make_plant
 from jaxwbc.sim.scenario import Scenario
 
 
@@ -290,7 +291,7 @@ def rollout(
     Args:
         scenario: from `jaxwbc.sim.scenario.load` / `builtin`.
         params: `jaxwbc.Params` (validated; a batch via `jax.vmap`).
-        plant: a name of `jaxwbc.sim.plant.PLANTS` or a `Plant` object; under `jit`
+        plant: a name of `jaxwbc.sim.plants.PLANTS` or a `Plant` object; under `jit`
             pass an object (it is a pytree) or mark `plant` static.
         key: PRNG key for the operator's randomisation, or None (nominal operator).
         robot: the controller's geometry (default: the plant's).

@@ -37,6 +37,10 @@ from jaxwbc.control.robot import N_JOINTS, N_WHEELS
 from jaxwbc.sim import operator as operator_lib
 from jaxwbc.sim.plant import Sense
 
+AUDIT_TOLERANCE = 0.05
+"""J: the energy audit's slack (`passivity_margin >= -AUDIT_TOLERANCE`) for the
+discretisation of the tank's rotation work and, on MJX, the plank's kinetic energy
+between the hand and the sensor."""
 FORCE_BINS = 512
 FORCE_BIN_WIDTH = 0.25  # N
 TANK_AT_EPS_TOLERANCE = 1e-3  # J: the tank counts as empty within this of eps

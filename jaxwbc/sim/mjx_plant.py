@@ -126,8 +126,11 @@ class MjxPlant:
         # wheel speeds of the measured (v, w): v along the heading (lateral slip ignored)
         c, s = jnp.cos(base_pose[2]), jnp.sin(base_pose[2])
         v = c * base_velocity[0] + s * base_velocity[1]
-        r, L = self.robot.wheel_radius, self.robot.wheel_separation
-        wheels = jnp.stack([(v - base_velocity[2] * L / 2) / r, (v + base_velocity[2] * L / 2) / r])
+        wheels = jnp.stack(
+            kinematics.wheels_from_unicycle(
+                self.robot.wheel_radius, self.robot.wheel_separation, v, base_velocity[2]
+            )
+        )
         return Sense(
             base_pose=base_pose,
             q_arm=q_arm,

@@ -12,7 +12,7 @@ differentiate through it. `hand_force` (3,) is the operator's force on the plank
 end, world frame, held over the control period. The wrench is world-frame force, then
 torque about the tool point, with the plank's weight removed (a calibrated F/T).
 
-The implementations, by name (`PLANTS`; `make_plant` builds one):
+The implementations, by name (`jaxwbc.sim.plants`: `PLANTS`, `make_plant`):
 - "kinematic": `jaxwbc.sim.kinematic_plant.KinematicPlant`, perfect velocity tracking
   and a massless plank for the sensor (the paper's assumptions: its robot declares no
   load, so a controller that compensates the load's inertia compensates nothing);
@@ -28,12 +28,6 @@ import jax.numpy as jnp
 
 from jaxwbc.control.controller import Command
 from jaxwbc.control.robot import Robot
-from jaxwbc.errors import ConfigError
-
-PLANTS = ("kinematic", "mjx")
-DEFAULT_PLANT = "kinematic"
-"""The plant every command and function uses unless told otherwise: the fast one that
-`sweep`, `tune` and the tests were measured on."""
 
 PlantState = Any
 """A plant's own state: any pytree (`KinematicState`, `MjxState`)."""
@@ -78,22 +72,3 @@ class Plant(Protocol):
 def transported_wrench(p_tool: jax.Array, p_end: jax.Array, force: jax.Array) -> jax.Array:
     """(N_TWIST,) the force `force` at `p_end` as a wrench about `p_tool` (force, torque)."""
     return jnp.concatenate([force, jnp.cross(p_end - p_tool, force)])
-
-
-def make_plant(plant: str | Plant = DEFAULT_PLANT, robot: Robot | None = None) -> Plant:
-    """A plant from its name (`PLANTS`), or a `Plant` object (returned as is)."""
-    if not isinstance(plant, str):
-        if not isinstance(plant, Plant):
-            raise ConfigError("plant", type(plant).__name__, f"a Plant or one of {PLANTS}")
-        return plant
-    if plant == "kinematic":
-        from jaxwbc.sim.kinematic_plant import KinematicPlant
-
-        # the paper's assumption: the sensor reads the hand force exactly (no load inertia)
-        return KinematicPlant((robot if robot is not None else Robot.mir100_ur10e()).without_load())
-    robot = robot if robot is not None else Robot.mir100_ur10e()
-    if plant == "mjx":
-        from jaxwbc.sim.mjx_plant import MjxPlant
-
-        return MjxPlant.create(robot)
-    raise ConfigError("plant", plant, f"one of {PLANTS}")

@@ -54,7 +54,7 @@ import numpy as np
 
 from jaxwbc import files, tables
 from jaxwbc.control.pytree import as_dtype, static_field
-from jaxwbc.control.robot import N_JOINTS
+from jaxwbc.control.robot import N_JOINTS, Robot
 from jaxwbc.errors import ConfigError
 from jaxwbc.sim import operator as operator_lib
 
@@ -155,8 +155,6 @@ def _steps(duration, dt, log_every, field) -> int:
 
 def from_dict(data: dict, dtype=None, source: str = "scenario") -> Scenario:
     """Build and validate a scenario from a parsed TOML table."""
-    from jaxwbc.control.robot import Robot
-
     tables.require_kind(data, "operator", source)
     top = tables.Table(data, allowed=_TOP_KEYS)
     name = top.string("name", "scenario")

@@ -4,8 +4,9 @@
     jaxwbc sweep SPEC --out DIR --ray local      # start a one-machine cluster in-process
     jaxwbc sweep SPEC --out DIR --ray HOST:6379  # a given cluster
 
-Each chunk runs `jaxwbc.sweep.run.compute_chunk` as a task that asks for `task_cpus`
-CPUs and shards its chunk over as many XLA CPU devices: the task's worker process is
+Each chunk runs the function the sweep hands the executor (`jaxwbc.sweep.run.compute_chunk`)
+as a task that asks for `task_cpus` CPUs and shards its chunk over as many XLA CPU
+devices: the task's worker process is
 started with the matching XLA_FLAGS (`runtime_env`), so jax in it sees them when it
 starts its backend. The compiled chunk function is cached per worker process, so a
 worker compiles once and then serves task after task. A task whose worker or node dies
@@ -23,6 +24,8 @@ import os
 import socket
 import time
 import warnings
+
+import jax
 
 from jaxwbc import runtime
 from jaxwbc.errors import ConfigError, UserError
@@ -60,32 +63,32 @@ def connect(address: str):
     return ray
 
 
-def _chunk_task(spec, index: int, x64: bool):
+def _chunk_task(compute, spec, index: int, x64: bool):
     """The body of one Ray task (runs in a worker process)."""
-    import jax
-
     jax.config.update("jax_enable_x64", x64)
-    from jaxwbc.sweep.run import compute_chunk
-
     started = time.perf_counter()
     devices = jax.devices()
-    columns = compute_chunk(spec, index, devices)
+    columns = compute(spec, index, devices)
     record = {"seconds": time.perf_counter() - started, "devices": len(devices),
               "where": f"ray:{socket.gethostname()}:{os.getpid()}"}  # fmt: skip
     return columns, record
 
 
 class RayExecutor:
-    """Submits chunk tasks to a Ray cluster and hands back their results."""
+    """Submits chunk tasks to a Ray cluster and hands back their results.
 
-    def __init__(self, address: str, task_cpus: int = 1):
+    `compute(spec, index, devices) -> columns` is what each task runs (the sweep's
+    `compute_chunk`): a module-level function, which Ray sends by reference.
+    """
+
+    def __init__(self, address: str, compute, task_cpus: int = 1):
         if not isinstance(task_cpus, int) or task_cpus < 1:
             raise ConfigError("--task-cpus", task_cpus, "an integer >= 1")
         self.ray = connect(address)
-        import jax
 
         self.x64 = bool(jax.config.jax_enable_x64)
         self.task_cpus = task_cpus
+        self.compute = compute
         cpus = int(self.ray.cluster_resources().get("CPU", 0))
         if cpus < task_cpus:
             raise ConfigError("--task-cpus", task_cpus, f"at most the cluster's {cpus} CPUs")
@@ -101,7 +104,7 @@ class RayExecutor:
                 "task_cpus": self.task_cpus}  # fmt: skip
 
     def submit(self, spec, index: int):
-        return self._task.remote(spec, index, self.x64)
+        return self._task.remote(self.compute, spec, index, self.x64)
 
     def wait(self, refs: list, timeout: float):
         """[(ref, result)] of the tasks among `refs` that finished within `timeout`."""

@@ -58,13 +58,10 @@ def add_tune_parser(add_command) -> None:
 
 
 def run_tune(args: argparse.Namespace) -> int:
-    import jax
-
-    jax.config.update("jax_enable_x64", True)
-    from jaxwbc.sweep import tune
+    from jaxwbc.sweep import tune, tune_run
 
     spec = tune.load(args.spec)
-    report = tune.tune(spec, args.out, resume=args.resume, sweep=args.sweep,
+    report = tune_run.tune(spec, args.out, resume=args.resume, sweep=args.sweep,
                        progress=not args.no_progress, baselines=args.baselines)  # fmt: skip
     if report.get("loss"):
         curve = report["loss"]
@@ -94,9 +91,6 @@ def run_tune(args: argparse.Namespace) -> int:
 
 
 def run(args: argparse.Namespace) -> int:
-    import jax
-
-    jax.config.update("jax_enable_x64", True)
     from jaxwbc import files
     from jaxwbc.sweep import run as run_lib
     from jaxwbc.sweep import spec as spec_lib

@@ -32,12 +32,19 @@ import math
 import time
 from pathlib import Path
 
+import jax
+import jax.numpy as jnp
 import numpy as np
 
 from jaxwbc import files, provenance
 from jaxwbc.errors import ConfigError
+from jaxwbc.sim import scenario as scenario_lib
+from jaxwbc.sim.batch import batched, draw_keys, padded_indices
+from jaxwbc.sim.loop import rollout
+from jaxwbc.sim.plants import make_plant
 from jaxwbc.sweep import claims as claims_lib
-from jaxwbc.sweep.spec import Spec
+from jaxwbc.sweep import cluster
+from jaxwbc.sweep.spec import Spec, batch_params
 
 # Metrics where larger is better; every other metric is minimised.
 MAXIMISED = {"distance_min", "tank_min"}
@@ -76,14 +83,6 @@ def _evaluator(spec: Spec, devices):
 
 @functools.cache
 def _cached_evaluator(scenario_name, plant_name, duration, randomisations, devices):
-    import jax
-    import jax.numpy as jnp
-
-    from jaxwbc.sim import scenario as scenario_lib
-    from jaxwbc.sim.batch import batched
-    from jaxwbc.sim.loop import rollout
-    from jaxwbc.sim.plant import make_plant
-
     scenario = scenario_lib.load(scenario_name, duration=duration)
     plant = make_plant(plant_name)
 
@@ -97,12 +96,7 @@ def _cached_evaluator(scenario_name, plant_name, duration, randomisations, devic
 
 
 def _keys(spec: Spec, indices: np.ndarray):
-    import jax
-
-    root = jax.random.key(spec.seed)
-    per_setting = jax.vmap(
-        lambda i: jax.random.split(jax.random.fold_in(root, i), spec.randomisations)
-    )
+    per_setting = jax.vmap(lambda i: draw_keys(spec.seed, i, count=spec.randomisations))
     return per_setting(np.asarray(indices))
 
 
@@ -120,14 +114,10 @@ def compute_chunk(spec: Spec, index: int, devices) -> dict[str, np.ndarray]:
     multiple of the devices; the last chunk padded with copies of its final setting,
     dropped here), so one compiled function serves every chunk.
     """
-    import jax
-
-    from jaxwbc.sweep.spec import batch_params
 
     chunk, _ = chunk_layout(spec)
-    lanes = math.ceil(chunk / len(devices)) * len(devices)
     evaluate, _ = _evaluator(spec, devices)
-    indices = np.minimum(np.arange(index * chunk, index * chunk + lanes), spec.settings - 1)
+    indices = padded_indices(index * chunk, chunk, spec.settings, devices)
     batch = jax.tree.map(lambda x: x[indices], batch_params(spec))
     metrics = jax.device_get(evaluate(batch, _keys(spec, indices)))
     valid = min((index + 1) * chunk, spec.settings) - index * chunk
@@ -158,15 +148,11 @@ def run(
         stale_after: seconds without a heartbeat after which another owner's claim is
             taken over.
     """
-    import jax
-
-    from jaxwbc.sweep.spec import batch_params
 
     executor = None
     if ray is not None:
-        from jaxwbc.sweep import cluster
-
-        executor = cluster.RayExecutor(ray, task_cpus)  # fails at once if ray is missing
+        # fails at once if ray is missing
+        executor = cluster.RayExecutor(ray, compute_chunk, task_cpus)
     out = Path(out)
     spec_file = out / "spec.json"
     if spec_file.exists():

@@ -12,11 +12,11 @@ settings (at least Hansen's 4 + 3 ln d) evaluated as one vmapped batch. Each met
 `population` best settings by that loss are then compared on the population's selection
 draws, and the least is the method's pick.
 
-The picks, the paper defaults and their fixed admittance are evaluated on the held-out
-draws: each draw's loss, the ratio of means to the fixed admittance and of the gradient's
-to each method with paired bootstrap CIs, the robust loss, the worst draw and the draws
-that oscillate (the evaluation's criterion). Written to comparison.json and
-comparison.md.
+The picks, the defaults (`Params.default()`) and their fixed admittance are evaluated
+on the held-out draws: each draw's loss, the ratio of means to the fixed admittance and
+of the gradient's to each method with paired bootstrap CIs, the robust loss, the worst
+draw and the draws that oscillate (the evaluation's criterion). Written to
+comparison.json and comparison.md.
 """
 
 from __future__ import annotations
@@ -25,18 +25,22 @@ import json
 import time
 from pathlib import Path
 
+import jax.numpy as jnp
 import numpy as np
 
 from jaxwbc import files
+from jaxwbc.control.oscillation import SUSTAINED_SECONDS
 from jaxwbc.errors import ConfigError
+from jaxwbc.evaluate.bootstrap import paired_ratio
 from jaxwbc.sweep import tune as tune_lib
+from jaxwbc.sweep.spec import halton
 
 METHODS = ("halton", "random", "cmaes")
 
 
 def compare(spec: tune_lib.TuneSpec, out: Path, report: dict, tuned, *, progress=True):
     """Run the baselines at `report`'s compute; write their comparison and return it
-    (rows: fixed, paper_defaults, gradient, then `METHODS`) with {method: its pick}."""
+    (rows: fixed, defaults, gradient, then `METHODS`) with {method: its pick}."""
     budget = report["compute"]["simulated_seconds"]
     methods = {name: search(spec, name, budget, progress=progress) for name in METHODS}
     gradient = {"params": tuned, "settings": spec.population, "simulated_seconds": budget,
@@ -50,7 +54,6 @@ def compare(spec: tune_lib.TuneSpec, out: Path, report: dict, tuned, *, progress
 def search(spec: tune_lib.TuneSpec, name: str, budget: float, *, progress=True) -> dict:
     """One baseline (`METHODS`) with `budget` simulated seconds: its pick's `params`, the
     settings it evaluated and its compute (simulated and wall seconds)."""
-    import jax.numpy as jnp
     from tqdm import tqdm
 
     _, base, _, _, forward = tune_lib._compiled(spec)
@@ -100,8 +103,6 @@ def require_cmaes() -> None:
 
 
 def _halton(spec, losses_of, settings, dimensions):
-    from jaxwbc.sweep.spec import halton
-
     return losses_of(halton(settings, dimensions, spec.seed + 1), 0)
 
 
@@ -136,15 +137,12 @@ _SEARCHES = {"halton": _halton, "random": _random, "cmaes": _cmaes}
 
 
 def _held_out_table(spec, methods: dict) -> dict:
-    """Each method's pick, the paper defaults and the fixed admittance on the held-out
+    """Each method's pick, the defaults and the fixed admittance on the held-out
     draws: per-draw losses, ratios with paired CIs, worst draw, oscillating draws."""
-    from jaxwbc.control.oscillation import SUSTAINED_SECONDS
-    from jaxwbc.evaluate.bootstrap import paired_ratio
-
     base = tune_lib._compiled(spec)[1]
     evaluate = tune_lib.held_out_loss(spec)
     rows = {"fixed": {"params": base.fixed_admittance()},
-            "paper_defaults": {"params": base}, **methods}  # fmt: skip
+            "defaults": {"params": base}, **methods}  # fmt: skip
     draws = {}
     for name, row in rows.items():
         robust, (losses, metrics) = evaluate(row["params"])

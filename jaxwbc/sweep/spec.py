@@ -30,11 +30,14 @@ import itertools
 import json
 from pathlib import Path
 
+import jax
+import jax.numpy as jnp
 import numpy as np
 
 from jaxwbc import files, tables
+from jaxwbc.control.controller import Params
 from jaxwbc.errors import ConfigError
-from jaxwbc.sim.plant import DEFAULT_PLANT
+from jaxwbc.sim.plants import DEFAULT_PLANT, PLANTS
 
 DESIGNS = ("grid", "halton", "latin")
 _TOP_KEYS = {
@@ -151,9 +154,6 @@ def latin_hypercube(n: int, d: int, seed: int) -> np.ndarray:
 
 def from_dict(data: dict, source: str = "sweep spec") -> Spec:
     """Validate a parsed spec; every error names its key."""
-    from jaxwbc.control.controller import Params
-    from jaxwbc.sim.plant import PLANTS
-
     tables.require_kind(data, "vary", source)
     top = tables.Table(data, allowed=_TOP_KEYS)
     plant = top.choice("plant", DEFAULT_PLANT, PLANTS)
@@ -214,8 +214,6 @@ def from_dict(data: dict, source: str = "sweep spec") -> Spec:
 
 def _scalar_field(name: str, scalar: tuple[str, ...], where: str) -> str:
     """The flat name of a scalar `Params` field given by its flat or dotted name."""
-    from jaxwbc.control.controller import Params
-
     try:
         flat = Params.flat_name(*Params.resolve(name, name))
     except ConfigError:
@@ -238,10 +236,6 @@ def load(path: str | Path | None) -> Spec:
 
 def batch_params(spec: Spec, dtype=None):
     """(settings,) batch of validated `Params`: the defaults, `fixed`, then each point."""
-    import jax
-    import jax.numpy as jnp
-
-    from jaxwbc.control.controller import Params
 
     base = Params.default(dtype, **spec.fixed)
     points = spec.design_points()

@@ -1,5 +1,6 @@
 """Tuning of the controller through the whole closed loop: a population of starts
-descended by gradient (optax), with the baselines of `jaxwbc.sweep.search` beside it.
+descended by gradient (optax); the baselines are `jaxwbc.sweep.search`, and
+`jaxwbc.sweep.tune_run` runs either, writing the outputs below.
 
 A run's loss (`loss_of_metrics`, the one definition: the descent, the baselines and the
 ranking of a sweep by `--sweep DIR` all use it) is
@@ -76,8 +77,8 @@ Output directory: checkpoint.npz (z, optimiser state, the safeguard's state, ste
 history, written atomically after every step; `--resume` continues from it),
 tuned_params.json (loadable by `jaxwbc export --params`), report.json (loss curve, tuned
 values, the population's starts and ends, restarts and drops, its compute, held-out
-metrics of the paper defaults, the best sweep setting if `--sweep DIR` is given, and the
-tuned setting), loss.png, with `evaluation_draws` evaluation/ (`jaxwbc evaluate`'s
+metrics of the defaults (`Params.default()`), the best sweep setting if `--sweep DIR` is
+given, and the tuned setting), loss.png, with `evaluation_draws` evaluation/ (`jaxwbc evaluate`'s
 files), and with `--baselines` comparison.json and comparison.md.
 """
 
@@ -89,14 +90,25 @@ import functools
 import io
 import json
 import math
+import time
 from collections.abc import Mapping
 from pathlib import Path
 
+import jax
+import jax.numpy as jnp
 import numpy as np
 
-from jaxwbc import files, params_file, provenance, tables
+from jaxwbc import files, tables
+from jaxwbc.control.controller import Params
+from jaxwbc.control.oscillation import DETECTION_THRESHOLD
 from jaxwbc.errors import ConfigError
-from jaxwbc.sim.plant import DEFAULT_PLANT
+from jaxwbc.sim import loop
+from jaxwbc.sim import scenario as scenario_lib
+from jaxwbc.sim.batch import devices_for, draw_keys, split_over
+from jaxwbc.sim.metrics import Metrics
+from jaxwbc.sim.plants import DEFAULT_PLANT, PLANTS, make_plant
+from jaxwbc.sweep import spec as sweep_spec_lib
+from jaxwbc.sweep.spec import halton
 
 _KEYS = {"scenario", "plant", "duration", "sensor_delay", "tune", "steps", "learning_rate",
          "optimizer",
@@ -176,7 +188,7 @@ class TuneSpec:
     seed: int = 0
     weights: tuple[tuple[str, float], ...] = tuple(_WEIGHTS.items())
     loss: tuple[tuple[str, float], ...] = ()  # extra terms: (Metrics field, weight)
-    population: int = 1  # starts descended at once (1: from the paper defaults)
+    population: int = 1  # starts descended at once (1: from the defaults)
     start: tuple[tuple[str, float, float], ...] = ()  # (coordinate, low, high) of the starts
     evaluation_draws: int = 0  # held-out draws of the final paired evaluation (0: none)
     clip_norm: float = 1.0  # the gradient's global norm is clipped to this (in z)
@@ -193,8 +205,6 @@ class TuneSpec:
 
 
 def from_dict(data: dict, source: str = "tuning spec") -> TuneSpec:
-    from jaxwbc.sim.plant import PLANTS
-
     tables.require_kind(data, "tune", source)
     top = tables.Table(data, allowed=_KEYS)
     raw = top.get("tune", list(TuneSpec.tune))
@@ -210,7 +220,6 @@ def from_dict(data: dict, source: str = "tuning spec") -> TuneSpec:
     if not 0 < weights["cvar_share"] <= 1:
         raise ConfigError("weights.cvar_share", weights["cvar_share"], "must be in (0, 1]")
     duration = top.get("duration", TuneSpec.duration)
-    from jaxwbc.sim.metrics import Metrics
 
     scalar_metrics = [
         n for n in Metrics._fields if n not in ("joint_speed_peak", "wheel_speed_peak")
@@ -341,11 +350,10 @@ def start_box(spec: TuneSpec) -> tuple[np.ndarray, np.ndarray]:
 
 
 def population_starts(spec: TuneSpec, params) -> np.ndarray:
-    """(population, tuned) starting z: the paper defaults for a population of 1, else
+    """(population, tuned) starting z: the defaults for a population of 1, else
     scrambled Halton points over the `start` ranges (each start a valid setting)."""
     if spec.population == 1:
         return to_unconstrained(spec, params)[None, :]
-    from jaxwbc.sweep.spec import halton
 
     low, high = start_box(spec)
     unit = halton(spec.population, len(spec.tune), spec.seed)
@@ -354,9 +362,6 @@ def population_starts(spec: TuneSpec, params) -> np.ndarray:
 
 def from_unconstrained(spec: TuneSpec, z, params):
     """`params` with the tuned coordinates set from z: always a valid setting."""
-    import jax
-    import jax.numpy as jnp
-
     dtype = params.admittance.alpha_a.dtype
     values = {}
     for i, name in enumerate(spec.tune):
@@ -401,10 +406,6 @@ def loss_of_metrics(spec: TuneSpec, metrics: Mapping, energy_min, duration):
     Returns:
         The loss, shaped as the metrics.
     """
-    import jax
-    import jax.numpy as jnp
-
-    from jaxwbc.control.oscillation import DETECTION_THRESHOLD
 
     w = dict(spec.weights)
     get = lambda name: jnp.asarray(metrics[name])  # noqa: E731
@@ -432,8 +433,6 @@ def robust_loss(spec: TuneSpec, losses):
     """The loss of a setting over draws, `losses` (..., draws): their mean plus `cvar`
     times their CVaR, the mean of the worst `cvar_share` of them (at least one), so that
     a setting good on average but bad with a few operators loses."""
-    import jax.numpy as jnp
-
     w = dict(spec.weights)
     n = losses.shape[-1]
     worst = jnp.sort(losses, axis=-1)[..., n - cvar_count(spec, n) :]
@@ -446,12 +445,8 @@ def cvar_count(spec: TuneSpec, draws: int) -> int:
 
 
 def make_loss(spec: TuneSpec):
-    """(loss(z, keys), loss_of_params(params, keys), paper defaults): each returns
+    """(loss(z, keys), loss_of_params(params, keys), the defaults): each returns
     (the robust loss over the keys' operators, (each draw's loss, their metrics))."""
-    import jax
-
-    from jaxwbc.control.controller import Params
-    from jaxwbc.sim import loop
 
     scenario, plants = _scenario_and_plants(spec)
     base = Params.default()
@@ -476,9 +471,6 @@ def make_loss(spec: TuneSpec):
 
 
 def _scenario_and_plants(spec: TuneSpec):
-    from jaxwbc.sim import scenario as scenario_lib
-    from jaxwbc.sim.plant import make_plant
-
     scenario = scenario_lib.load(
         spec.scenario, duration=spec.duration, sensor_delay=spec.sensor_delay
     )
@@ -490,10 +482,7 @@ TRAIN, HELD_OUT, SELECTION, SEARCH = 0, 1, 2, 3
 
 
 def _keys(spec: TuneSpec, purpose: int, index: int, count: int):
-    import jax
-
-    root = jax.random.fold_in(jax.random.key(spec.seed), purpose)
-    return jax.random.split(jax.random.fold_in(root, index), count)
+    return draw_keys(spec.seed, purpose, index, count=count)
 
 
 def _optimizer(spec: TuneSpec):
@@ -508,8 +497,6 @@ def _optimizer(spec: TuneSpec):
 
 
 def _save_checkpoint(path: Path, spec: TuneSpec, z, opt_state, step, history, guard) -> None:
-    import jax
-
     leaves = jax.tree.leaves(opt_state)
     optimiser = {f"opt_{i}": np.asarray(leaf) for i, leaf in enumerate(leaves)}
     files.atomic_savez(path, spec=np.asarray(spec.to_json()), z=np.asarray(z), step=step,
@@ -519,11 +506,10 @@ def _save_checkpoint(path: Path, spec: TuneSpec, z, opt_state, step, history, gu
 
 
 @functools.cache
-def _compiled(spec: TuneSpec):
+def _compiled(spec: TuneSpec, devices: tuple | None = None):
     """(loss, base params, jitted update, optimizer, jitted forward): one compile per spec
-    and process."""
-    import jax
-
+    and process. The starts are split over `devices` (default: the most of the local
+    devices that split the population evenly)."""
     loss_fn, _, base = make_loss(spec)
     optimizer = _optimizer(spec)
 
@@ -540,10 +526,15 @@ def _compiled(spec: TuneSpec):
         updates, opt_state = jax.vmap(optimizer.update)(grad, opt_state, z)
         return z + updates, opt_state, values
 
-    update = jax.jit(step)
     # the robust loss and each draw's loss of a batch of settings (no gradient)
-    forward = jax.jit(jax.vmap(lambda z, keys: (lambda r: (r[0], r[1][0]))(loss_fn(z, keys)),
-                               in_axes=(0, None)))  # fmt: skip
+    def losses(z, keys):
+        return jax.vmap(lambda one: (lambda r: (r[0], r[1][0]))(loss_fn(one, keys)))(z)
+
+    # One XLA CPU device runs on about one core: the starts are split over the devices
+    # (`jaxwbc tune` makes one per core), each device descending its share on all draws.
+    devices = devices_for(spec.population) if devices is None else list(devices)
+    update = split_over(step, devices, whole=(2,))
+    forward = split_over(losses, devices, whole=(1,))
     return loss_fn, base, update, optimizer, forward
 
 
@@ -602,72 +593,8 @@ class _Guard:
         return bad | self.dropped
 
 
-def tune(
-    spec: TuneSpec,
-    out: str | Path,
-    *,
-    resume: bool = False,
-    sweep: str | None = None,
-    progress: bool = True,
-    baselines: bool = False,
-) -> dict:
-    """Run (or continue) a tuning; write the outputs (module docstring); return the report.
-
-    The spec's `method` writes tuned_params.json: the gradient population, or a baseline
-    of `jaxwbc.sweep.search` run alone with `budget`. With `baselines`, the population and
-    every baseline run at the population's compute and their comparison is written.
-    """
-    import jax
-
-    from jaxwbc.sweep import search
-
-    out = Path(out)
-    swept = None if sweep is None else best_sweep(spec, sweep)
-    if baselines or spec.method == "cmaes":
-        search.require_cmaes()
-    out.mkdir(parents=True, exist_ok=True)
-    provenance.record(out, "tune", spec_text=spec.to_json(), devices=len(jax.devices()))
-    base = _compiled(spec)[1]
-    report, history, gradient = {}, [], None
-    if spec.method == "gradient" or baselines:
-        report, gradient, history = _descend(spec, out, resume, progress)
-    picks = {}
-    if baselines:
-        report["comparison"], picks = search.compare(spec, out, report, gradient,
-                                                     progress=progress)  # fmt: skip
-    elif spec.method != "gradient":
-        rollouts = (spec.steps * spec.population * spec.randomisations * len(spec.plants)
-                    * GRADIENT_COST)  # fmt: skip
-        budget = spec.budget or rollouts * _duration(spec.scenario, spec.duration)
-        row = search.search(spec, spec.method, budget, progress=progress)
-        picks[spec.method] = row.pop("params")
-        report["compute"] = row
-    tuned = gradient if spec.method == "gradient" else picks[spec.method]
-    params_file.write(out / "tuned_params.json", tuned)
-    report["method"] = spec.method
-    report["tuned"] = {n: coordinate_value(n, tuned) for n in spec.tune}
-    candidates = {"paper_defaults": base}
-    if swept is not None:
-        candidates["best_sweep"] = swept[0]
-        report["best_sweep"] = swept[1]
-    if gradient is not None and spec.method != "gradient":
-        candidates["gradient"] = gradient
-    candidates["tuned"] = tuned
-    report["held_out"] = _held_out(spec, candidates)
-    if spec.evaluation_draws:
-        report["evaluation"] = _evaluation(spec, out, candidates)
-    files.atomic_write(out / "report.json", json.dumps(report, indent=1))
-    if history:
-        _plot_loss(out / "loss.png", history)
-    return report
-
-
 def _descend(spec: TuneSpec, out: Path, resume: bool, progress: bool):
     """The gradient population, checkpointed every step: (report, its pick, history)."""
-    import time
-
-    import jax
-    import jax.numpy as jnp
     from tqdm import tqdm
 
     _, base, update, optimizer, forward = _compiled(spec)
@@ -747,8 +674,6 @@ def _descend(spec: TuneSpec, out: Path, resume: bool, progress: bool):
 
 def _where_rows(keep, new, old):
     """`new` where `keep` (one flag per start, the leading axis), else `old`."""
-    import jax.numpy as jnp
-
     return jnp.where(keep.reshape((-1,) + (1,) * (new.ndim - 1)), new, old)
 
 
@@ -783,9 +708,6 @@ def best_sweep(spec: TuneSpec, sweep: str | Path):
     scenario, duration and plant as `spec` (else `ConfigError` naming both). Read before
     the first optimiser step, so a wrong `--sweep DIR` fails at once.
     """
-    import jax
-
-    from jaxwbc.sweep import spec as sweep_spec_lib
 
     folder = Path(sweep)
     text = files.read_text(folder / "spec.json", "sweep spec (is --sweep a sweep directory?)")
@@ -814,8 +736,6 @@ def best_sweep(spec: TuneSpec, sweep: str | Path):
 
 def _duration(scenario: str, duration: float | None) -> float:
     """s: a spec's duration, or its scenario's when the spec does not override it."""
-    from jaxwbc.sim import scenario as scenario_lib
-
     return float(scenario_lib.load(scenario).duration if duration is None else duration)
 
 
@@ -849,58 +769,6 @@ def held_out_loss(spec: TuneSpec):
     """Jitted params -> (robust loss, (each draw's loss, metrics)) on the held-out draws,
     which training never sees: one compile per spec and process, shared by the tuning's
     report and the baselines' table."""
-    import jax
-
     keys = _keys(spec, HELD_OUT, 0, spec.held_out)
     loss_of_params = make_loss(spec)[1]
     return jax.jit(lambda params: loss_of_params(params, keys))
-
-
-def _held_out(spec: TuneSpec, candidates: dict) -> dict:
-    """Robust loss, worst draw and mean metrics of each {name: Params} on draws never
-    used in training."""
-    evaluate = held_out_loss(spec)
-    result = {}
-    for name, params in candidates.items():
-        loss, (losses, metrics) = evaluate(params)
-        result[name] = {"loss": float(loss), "worst_draw_loss": float(np.max(losses))} | {
-            field: float(np.mean(value)) for field, value in metrics._asdict().items()
-            if np.ndim(value) == 1
-        }  # fmt: skip
-    return result
-
-
-def _evaluation(spec: TuneSpec, out: Path, candidates: dict) -> dict:
-    """`jaxwbc evaluate` of fixed and each {name: Params} on held-out draws, on each plant
-    (evaluation/, or evaluation/PLANT/ with several plants; {plant: report} then)."""
-    from jaxwbc.evaluate import run as evaluate_lib
-
-    named = {"fixed": candidates["paper_defaults"].fixed_admittance(), **candidates}
-    reports = {}
-    for plant in spec.plants:
-        evaluation = {
-            "preset": "default", "plant": plant, "draws": spec.evaluation_draws,
-            "seed": spec.seed + 1_000_003,  # never the training draws' stream
-            "resamples": 2000,
-            "scenarios": [{"name": spec.scenario, "operator": None, "duration": spec.duration,
-                           "sensor_delay": spec.sensor_delay}],
-        }  # fmt: skip
-        folder = out / "evaluation" / (plant if len(spec.plants) > 1 else "")
-        report = evaluate_lib.evaluate_controllers(evaluation, folder, named)
-        reports[plant] = next(iter(report.values()))
-    return reports if len(spec.plants) > 1 else reports[spec.plants[0]]
-
-
-def _plot_loss(path: Path, history) -> None:
-    import matplotlib
-
-    matplotlib.use("Agg")
-    import matplotlib.pyplot as plt
-
-    fig, ax = plt.subplots(figsize=(6, 3.5), constrained_layout=True)
-    losses = np.asarray(history, np.float64).reshape(len(history), -1)
-    ax.plot(np.arange(1, len(history) + 1), losses, lw=0.8, alpha=0.6)
-    ax.set_xlabel("optimiser step")
-    ax.set_ylabel("training loss")
-    fig.savefig(path, dpi=100)
-    plt.close(fig)
