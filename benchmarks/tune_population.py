@@ -7,7 +7,9 @@ process so that its peak resident memory (ru_maxrss) is its own. The process has
 CPU device per core (`--devices`), as `jaxwbc tune` does, and times the update two ways,
 interleaved round by round: the starts split over the devices (what `jaxwbc tune` runs)
 and on one device (the peer: what it ran before it split them); the largest population's
-process also times `--against` starts (16) on one device in the same rounds. The time is the median
+process also times `--against` starts (16) on one device in the same rounds. "split vs
+one": the largest relative difference of the starts' z after the steps (rounding only:
+XLA vectorises a device's share differently from the whole batch). The time is the median
 of the updates after the first (which compiles). The forward pass of the baselines
 (`jaxwbc tune --baselines`), measured in the same process on the same batch, gives a
 gradient rollout's cost in forward rollouts.
@@ -66,7 +68,8 @@ def child(population: int, duration: float, randomisations: int, steps: int,
             jax.block_until_ready(value)
             times[way].append(time.perf_counter() - began)
             state[way] = (z, opt_state)
-    same = bool(np.array_equal(np.asarray(state["split"][0]), np.asarray(state["one"][0])))
+    split_z, one_z = np.asarray(state["split"][0]), np.asarray(state["one"][0])
+    differ = float(np.max(np.abs(split_z - one_z) / np.maximum(np.abs(one_z), 1e-300)))
     forward_times = []
     for step in range(steps + 1):
         keys = tune_lib._keys(spec, 0, step, randomisations)
@@ -76,7 +79,7 @@ def child(population: int, duration: float, randomisations: int, steps: int,
     return {"compile_and_first_s": times["split"][0], "devices": len(split),
             "step_s": float(np.median(times["split"][1:])),
             "one_device_step_s": float(np.median(times["one"][1:])),
-            "same_steps": same, "forward_s": float(np.median(forward_times[1:])),
+            "relative_difference": differ, "forward_s": float(np.median(forward_times[1:])),
             "reference_step_s": float(np.median(times["reference"][1:])) if reference else None,
             "peak_gib": resource.getrusage(resource.RUSAGE_SELF).ru_maxrss / 2**20}  # fmt: skip
 
@@ -107,7 +110,7 @@ def main() -> int:
           f"goal-directed operator, kinematic plant, {args.devices} XLA CPU devices")  # fmt: skip
     print(f"{'starts':>7} {'devices':>8} {'s / step':>9} {'one device':>11} {'speed-up':>9} "
           f"{'starts x steps / s':>19} {'gradient / forward':>19} {'first step s':>13} "
-          f"{'peak GiB':>9} {'same steps':>11}")  # fmt: skip
+          f"{'peak GiB':>9} {'split vs one':>13}")  # fmt: skip
     steps, one = {}, {}
     for population in args.populations:
         result = subprocess.run(
@@ -124,7 +127,7 @@ def main() -> int:
               f"{row['one_device_step_s']:>11.2f} {speedup:>8.2f}x "
               f"{population / row['step_s']:>19.2f} {row['step_s'] / row['forward_s']:>18.2f}x "
               f"{row['compile_and_first_s']:>13.1f} {row['peak_gib']:>9.2f} "
-              f"{row['same_steps']!s:>11}")  # fmt: skip
+              f"{row['relative_difference']:>13.1e}")  # fmt: skip
     if row["reference_step_s"]:
         print(f"in the same process, rounds interleaved: {population} starts split take "
               f"{row['step_s'] / row['reference_step_s']:.2f}x the wall time of "

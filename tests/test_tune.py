@@ -347,18 +347,20 @@ out = {}
 for way, devices in (("split", None), ("one", tuple(jax.devices()[:1]))):
     _, base, update, optimizer, _ = tune_lib._compiled(spec, devices)
     z = jnp.asarray(tune_lib.population_starts(spec, base))
-    z, _, values = update(z, jax.vmap(optimizer.init)(z), tune_lib._keys(spec, 0, 0, 2))
+    state = jax.vmap(optimizer.init)(z)
+    for step in range(2):  # the first step's results fed back, as a tuning does
+        z, state, values = update(z, state, tune_lib._keys(spec, 0, step, 2))
     out[way] = {"z": np.asarray(z).tolist(), "values": np.asarray(values).tolist(),
-                "devices": len(z.sharding.device_set)}
+                "devices": len(z.sharding.device_set), "compiles": update._cache_size()}
 print(json.dumps(out))
 """
 
 
 def test_the_starts_split_over_two_devices_take_the_steps_they_take_on_one():
     """`jaxwbc tune` splits the population over one XLA device per core (one device runs
-    on about one core): each device descends its share, and every start's step is the
-    one it takes on a single device (to rounding: XLA vectorises a batch of one start
-    per device differently from a batch of two, 1 ulp measured)."""
+    on about one core): each device descends its share, compiled once, and every
+    start's steps are the ones it takes on a single device (to rounding: XLA vectorises
+    a batch of one start per device differently from a batch of two, 1 ulp measured)."""
     import json
     import subprocess
     import sys
@@ -370,6 +372,7 @@ def test_the_starts_split_over_two_devices_take_the_steps_they_take_on_one():
     assert result.returncode == 0, result.stderr[-2000:]
     out = json.loads(result.stdout.strip().splitlines()[-1])
     assert (out["split"]["devices"], out["one"]["devices"]) == (2, 1)
+    assert out["split"]["compiles"] == out["one"]["compiles"] == 1
     np.testing.assert_allclose(out["split"]["values"], out["one"]["values"], rtol=1e-12)
     np.testing.assert_allclose(out["split"]["z"], out["one"]["z"], rtol=1e-12, atol=1e-15)
     assert out["split"]["z"][0] != out["split"]["z"][1]  # two starts, two steps

@@ -5,7 +5,7 @@ from __future__ import annotations
 
 import jax
 import numpy as np
-from jax.sharding import Mesh, PartitionSpec
+from jax.sharding import Mesh, NamedSharding, PartitionSpec
 
 
 def batched(fn, devices=None):
@@ -37,13 +37,24 @@ def split_over(fn, devices=None, whole=()):
         return jax.jit(fn)
     mesh = Mesh(np.asarray(devices), ("batch",))
 
-    def call(*args):
+    def split(*args):
         specs = tuple(PartitionSpec() if i in whole else PartitionSpec("batch")
                       for i in range(len(args)))  # fmt: skip
         return jax.shard_map(fn, mesh=mesh, in_specs=specs, out_specs=PartitionSpec("batch"),
                              check_vma=False)(*args)  # fmt: skip
 
-    return jax.jit(call)
+    compiled = jax.jit(split)
+
+    def call(*args):
+        # Placed as the split will use them: jit compiles per input sharding, and a
+        # result fed back (a tuning's next step) would otherwise compile it a second time.
+        placed = [jax.device_put(arg, NamedSharding(mesh, PartitionSpec() if i in whole
+                                                    else PartitionSpec("batch")))
+                  for i, arg in enumerate(args)]  # fmt: skip
+        return compiled(*placed)
+
+    call._cache_size = compiled._cache_size  # as a jitted function's: its compiles
+    return call
 
 
 def devices_for(batch: int, devices=None) -> list:
