@@ -118,6 +118,17 @@ _OSCILLATION = DEFAULTS.oscillation_duration + oscillation.WINDOW
 SHAKING = (_OSCILLATION + 0.5, FAULT_AT + _OSCILLATION + 0.8)
 SHAKING = (*SHAKING, SHAKING[1] + 0.6)
 SCHEDULING = 3 * PERIOD + 0.02  # s: a sensor sample's age, the cycle, a late wake-up
+SAMPLING = 2 * PERIOD + 0.01  # s: a faulted sample reaching the loop's reading
+
+
+def _chosen_by_the_cycle_reading_at(topics, instant: float) -> float:
+    """The loop's clock when the first cycle that read at or after `instant` chose its
+    command (the instant a trip of that cycle is stamped with)."""
+    for _, m in topics["/jaxwbc/timing"]:
+        read = m["step"] * PERIOD + m["lateness"] + m["read"]
+        if read >= instant:
+            return read + m["control"]
+    raise AssertionError(f"no cycle read after {instant:.3f} s")
 
 
 @pytest.fixture(scope="module")
@@ -172,9 +183,10 @@ def test_each_fault_trips_its_rule_ramps_to_zero_and_latches_until_reset(live, t
         assert since >= injected, (since, injected)  # the shaking raised it, nothing before
         duration = loop.watchdog.config.oscillation_duration
         assert since + duration <= first_time <= since + duration + SCHEDULING, (first_time, since)
-    else:
+    else:  # by the cycle that reads once the bound has passed (a stalled loop reads late)
         bound = _bound(loop, rule)
-        assert first_time <= injected + bound + SCHEDULING, (first_time, injected, bound)
+        due = _chosen_by_the_cycle_reading_at(topics, injected + bound + SAMPLING)
+        assert first_time <= due + 1e-6, (first_time, injected, bound, due)
 
     times, commands = _commands(topics)
     assert np.isfinite(commands).all()  # nothing non-finite is ever sent
