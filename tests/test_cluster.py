@@ -21,6 +21,8 @@ from jaxwbc.sweep import claims as claims_lib
 from jaxwbc.sweep import run as run_lib
 from jaxwbc.sweep import spec as spec_lib
 
+pytestmark = pytest.mark.slow  # real time or a Ray cluster: `pytest -m "not slow"` skips
+
 
 def spec_text(duration: float) -> str:
     return testing.small_sweep_spec(duration=duration, settings=12, chunk=2)

@@ -31,6 +31,8 @@ from jaxwbc.deploy.interface import RobotCommand
 from jaxwbc.deploy.loop import RealTimeLoop
 from jaxwbc.deploy.sim_robot import SimRobot
 
+pytestmark = pytest.mark.slow  # real time or a Ray cluster: `pytest -m "not slow"` skips
+
 RATE = 200.0  # Hz: the tests' control rate (CI's two cores also run the simulation)
 PERIOD = 1.0 / RATE
 FAULT_AT, FAULT_FOR, RESET_AT, DURATION = 0.8, 0.6, 1.8, 2.4  # s
