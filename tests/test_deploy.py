@@ -88,7 +88,7 @@ def _index_above_since(topics, limit: float, trip: float) -> float:
     for at, index in steps:
         if at >= trip:
             break
-        since = (since or at) if index > limit else None
+        since = None if index <= limit else (since or at)  # NaN counts as above
     assert since is not None, "the index was not above its limit when the rule tripped"
     return since
 
@@ -183,8 +183,8 @@ def test_each_fault_trips_its_rule_ramps_to_zero_and_latches_until_reset(live, t
     if rule == "oscillation":  # timed from the index's rise, which the shaken robot sets
         since = _index_above_since(topics, loop.watchdog.config.oscillation_limit, first_time)
         assert since >= injected, (since, injected)  # the shaking raised it, nothing before
-        duration = loop.watchdog.config.oscillation_duration
-        assert since + duration <= first_time <= since + duration + SCHEDULING, (first_time, since)
+        held = loop.watchdog.config.oscillation_duration
+        assert since + held <= first_time <= since + held + SCHEDULING, (first_time, since)
     else:  # by the cycle that reads once the bound has passed (a stalled loop reads late)
         bound = _bound(loop, rule)
         due = _chosen_by_the_cycle_reading_at(topics, injected + bound + SAMPLING)

@@ -105,9 +105,8 @@ def test_the_supervisor_trips_ramps_latches_and_resets_only_when_it_may():
     # the end of the run: one ramp, no reset, over once latched
     assert supervisor.end(4.0, last) == [(4.0, "stop", "", "the end of the run: ramping to zero")]
     assert supervisor.end(4.1, last) == [] and not supervisor.finished(4.1, PERIOD)
-    while supervisor.mode != watchdog_lib.LATCHED:
-        supervisor.stopping_command(4.5)
-    assert supervisor.finished(4.5, PERIOD)
+    assert supervisor.stopping_command(4.5)[1]  # latched: the robot's own stop, as at a trip
+    assert supervisor.finished(4.5, PERIOD) and not supervisor.stopping_command(4.6)[1]
     assert supervisor.reset(4.6, []) == [(4.6, "reset-refused", "", "the run is ending")]
     # an end that comes while latched is over at once
     latched = watchdog_lib.Supervisor(config)

@@ -5,15 +5,16 @@
     metrics, log = sim.rollout(scenario, jaxwbc.Params.default(), plant="kinematic")
 
 Modules, one job each:
-    plant            the Plant contract, the plant names and `make_plant`
+    plant            the Plant contract
     kinematic_plant  perfect velocity tracking (the paper's assumption)
     mjx_plant        the shipped MJCF in MuJoCo MJX
+    plants           the plants by name: `PLANTS`, `make_plant`
     model            the MJCF, generated from `Robot`
     operator         the simulated person: reference path and hand impedance
     scenario         scenario files (TOML) and the built-in ones
     loop             the closed loop as one `lax.scan`: `rollout`, `start`, `advance`
     metrics          the per-rollout metrics, as running accumulators
-    batch            `vmap` over a batch, split over the local XLA devices
+    batch            `vmap` over a batch, split over the local XLA devices; padding, keys
     plots, command   the figures and the `jaxwbc simulate` command
 
 Importing it imports jax but starts no backend, so `jaxwbc.runtime.configure` still
