@@ -202,7 +202,7 @@ def test_each_fault_trips_its_rule_ramps_to_zero_and_latches_until_reset(live, t
     ends = [start + (np.argmax(~stopped[start:]) if not stopped[start:].all() else
                      len(stopped) - start) for start in starts]  # fmt: skip
     assert times[starts[0]] >= first_time - 1e-6, (times[starts[0]], first_time)
-    ramp = loop.safe_stop.config.ramp_time_max
+    ramp = loop.watchdog.config.ramp_time_max
     for start, end in zip(starts, ends, strict=True):  # the fault's stop, and any later one
         elapsed = times[start:end] - times[start]
         bound = speed[start - 1] * np.clip(1 - (elapsed - PERIOD) / ramp, 0, 1) + 1e-12

@@ -143,7 +143,6 @@ class RealTimeLoop:
             watchdog or watchdog_lib.WatchdogConfig(), self.period
         )
         self.supervisor = watchdog_lib.Supervisor(self.watchdog.config)
-        self.safe_stop = self.supervisor.safe_stop
         self.profile = profile or profile_lib.PROFILES["collaborative"]
         robot_geometry = getattr(backend, "robot", None)  # an artifact's is the shipped one
         if robot_geometry is None:

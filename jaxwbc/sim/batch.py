@@ -37,9 +37,11 @@ def split_over(fn, devices=None, whole=()):
         return jax.jit(fn)
     mesh = Mesh(np.asarray(devices), ("batch",))
 
+    def spec(i: int) -> PartitionSpec:
+        return PartitionSpec() if i in whole else PartitionSpec("batch")
+
     def split(*args):
-        specs = tuple(PartitionSpec() if i in whole else PartitionSpec("batch")
-                      for i in range(len(args)))  # fmt: skip
+        specs = tuple(spec(i) for i in range(len(args)))
         return jax.shard_map(fn, mesh=mesh, in_specs=specs, out_specs=PartitionSpec("batch"),
                              check_vma=False)(*args)  # fmt: skip
 
@@ -48,10 +50,8 @@ def split_over(fn, devices=None, whole=()):
     def call(*args):
         # Placed as the split will use them: jit compiles per input sharding, and a
         # result fed back (a tuning's next step) would otherwise compile it a second time.
-        placed = [jax.device_put(arg, NamedSharding(mesh, PartitionSpec() if i in whole
-                                                    else PartitionSpec("batch")))
-                  for i, arg in enumerate(args)]  # fmt: skip
-        return compiled(*placed)
+        return compiled(*(jax.device_put(arg, NamedSharding(mesh, spec(i)))
+                          for i, arg in enumerate(args)))  # fmt: skip
 
     call._cache_size = compiled._cache_size  # as a jitted function's: its compiles
     return call

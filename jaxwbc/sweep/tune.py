@@ -515,7 +515,7 @@ def _compiled(spec: TuneSpec, devices: tuple | None = None):
 
     def total(z, keys):
         values = jax.vmap(lambda one: loss_fn(one, keys)[0])(z)
-        return jax.numpy.sum(values), values
+        return jnp.sum(values), values
 
     def step(z, opt_state, keys):
         # Every start takes its own step on the same draws. The starts do not interact,
