@@ -51,12 +51,13 @@ def sweep_rate(plant: str, settings: int, duration: float) -> tuple[float, float
     text = spec_lib.DEFAULT_SPEC.replace('plant = "kinematic"', f'plant = "{plant}"')
     text = text.replace("settings = 1024", f"settings = {settings}")
     text = text.replace("[vary.alpha_a]", f"duration = {duration}\n[vary.alpha_a]")
-    spec = spec_lib.loads(text)
+    spec = spec_lib.SweepSpec.loads(text)
     chunk = min(spec.chunk, settings)
     folder = Path(tempfile.mkdtemp())
     try:
         # compile time alone: one chunk of a 1-chunk sweep of the same shapes
-        warm = spec_lib.loads(text.replace(f"settings = {settings}", f"settings = {chunk}"))
+        one_chunk = text.replace(f"settings = {settings}", f"settings = {chunk}")
+        warm = spec_lib.SweepSpec.loads(one_chunk)
         began = time.perf_counter()
         run_lib.run(warm, folder / "warm", progress=False)
         first = time.perf_counter() - began
@@ -92,7 +93,7 @@ def baseline_rate(steps: int) -> float:
 
 def gradient_cost(batch: int, duration: float) -> tuple[float, float]:
     """(seconds of one forward loss, seconds of one value-and-gradient), same batch."""
-    spec = tune_lib.from_dict({"scenario": "corridor", "duration": duration,
+    spec = tune_lib.TuneSpec.from_dict({"scenario": "corridor", "duration": duration,
                                "randomisations": batch, "steps": 1})  # fmt: skip
     loss_fn, base, update, optimizer = tune_lib._compiled(spec)
     z = jnp.asarray(tune_lib.to_unconstrained(spec, base))

@@ -43,7 +43,7 @@ def child(mode: str, count: int, text: str) -> dict:
 
         ray_module.init(num_cpus=count, include_dashboard=False, log_to_driver=False)
         ray = "auto"
-    spec = spec_lib.loads(text)
+    spec = spec_lib.SweepSpec.loads(text)
     folder = Path(tempfile.mkdtemp())
     run_lib.run(spec, folder / "warm", progress=False, ray=ray)  # every process compiles
     began = time.perf_counter()

@@ -42,7 +42,7 @@ def child(population: int, duration: float, randomisations: int, steps: int,
     from jaxwbc.sweep import tune as tune_lib
 
     def spec_of(starts):
-        return tune_lib.from_dict({
+        return tune_lib.TuneSpec.from_dict({
             "scenario": "shuttle", "duration": duration, "randomisations": randomisations,
             "population": starts, "steps": steps,
             "loss": {"effort_impulse": 0.05, "braking_impulse": 0.1, "overshoot_max": 10.0},

@@ -1,11 +1,12 @@
-"""Validation of the tables users write (scenario, sweep and tuning TOML files).
+"""Validation of the tables users write (scenario, sweep, tuning and evaluation files).
 
-One mechanism for every spec: a `Table` wraps a parsed TOML table, refuses unknown keys,
-and reads each value with a typed accessor that raises `ConfigError` naming the dotted
-key (`operator.speed`, `vary.beta.high`), the value and what is allowed, before anything
-is traced or compiled. A spec written for another command is recognised by its
-distinctive keys and named (`kind_of`), so `jaxwbc sweep tune.toml` says to run `jaxwbc
-tune` instead of listing unknown keys.
+Every spec validates through it (the spec classes share `spec_file.SpecFile`): a `Table`
+wraps a parsed TOML table, refuses unknown keys, and reads each value with a typed
+accessor that raises `ConfigError` naming the dotted key (`operator.speed`,
+`vary.beta.high`), the value and what is allowed, before anything is traced or compiled.
+A spec written for another command is recognised by its distinctive keys and named
+(`kind_of`), so `jaxwbc sweep tune.toml` says to run `jaxwbc tune` instead of listing
+unknown keys.
 """
 
 from __future__ import annotations

@@ -47,7 +47,7 @@ def assert_same_table(a: Path, b: Path) -> None:
 
 @pytest.fixture(scope="module")
 def local_run(tmp_path_factory):
-    spec = spec_lib.loads(spec_text(0.6))
+    spec = spec_lib.SweepSpec.loads(spec_text(0.6))
     out = tmp_path_factory.mktemp("local")
     return spec, run_lib.run(spec, out, progress=False)
 
@@ -135,7 +135,7 @@ def test_a_worker_killed_mid_task_loses_no_setting(ray_cluster, tmp_path):
     import psutil
 
     # A duration the workers have not compiled yet: the first tasks spend ~10 s compiling.
-    spec = spec_lib.loads(spec_text(0.8))
+    spec = spec_lib.SweepSpec.loads(spec_text(0.8))
     reference = run_lib.run(spec, tmp_path / "local", progress=False)
     result, errors = {}, []
 

@@ -472,20 +472,6 @@ def test_each_group_declares_its_fields_once_and_validates_on_its_own():
         TankParams.default(energy_init=0.1)
 
 
-def test_a_params_file_round_trips_exactly(tmp_path):
-    from jaxwbc import params_file
-
-    tuned = jaxwbc.Params.default(jnp.float64, alpha_a=11.4812345678901, beta=0.2240000001)
-    path = params_file.write(tmp_path / "p.json", tuned)
-    again = params_file.read(path, jnp.float64)
-    assert jax.tree.all(jax.tree.map(lambda a, b: bool(jnp.all(a == b)), tuned, again))
-    flat = tmp_path / "flat.json"
-    flat.write_text('{"alpha_a": 2.0, "admittance.beta": 0.3, "tank": {"energy_max": 12.0}}')
-    read = params_file.read(flat, jnp.float64)
-    assert (float(read.admittance.alpha_a), float(read.admittance.beta)) == (2.0, 0.3)
-    assert float(read.tank.energy_max) == 12.0
-
-
 @pytest.mark.parametrize(
     ("arguments", "field"),
     [

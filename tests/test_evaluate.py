@@ -16,6 +16,7 @@ import jaxwbc
 from jaxwbc import params_file, sim
 from jaxwbc.evaluate import bootstrap
 from jaxwbc.evaluate import run as evaluate_lib
+from jaxwbc.evaluate.spec import EvaluationSpec
 
 FIXED = jaxwbc.Params.default().fixed_admittance()
 
@@ -72,7 +73,7 @@ def test_evaluate_writes_pairs_and_a_report_that_agree(tmp_path):
     spec_file.write_text('draws = 4\nresamples = 200\n[[scenarios]]\nname = "straight"\n'
                          'operator = "goal_directed"\nduration = 3.0\n')  # fmt: skip
     twin = params_file.write(tmp_path / "twin.json", jaxwbc.Params.default())
-    spec = evaluate_lib.load_spec(spec_file)
+    spec = EvaluationSpec.load(spec_file)
     report = evaluate_lib.evaluate(spec, tmp_path / "out", [twin], progress=False)
     with open(tmp_path / "out" / "pairs.csv") as f:
         rows = list(csv.DictReader(f))
@@ -106,10 +107,10 @@ def test_a_spec_delays_its_scenarios_readings_in_whole_periods(tmp_path):
     one that is not a whole number of them is refused, naming the field and the value."""
     spec_file = tmp_path / "spec.toml"
     spec_file.write_text('[[scenarios]]\nname = "stress"\nsensor_delay = 0.004\n')
-    (entry,) = evaluate_lib.load_spec(spec_file)["scenarios"]
-    assert evaluate_lib._scenario(entry).sensor_delay_steps == 2  # dt = 2 ms
+    (entry,) = EvaluationSpec.load(spec_file).scenarios
+    assert entry.load().sensor_delay_steps == 2  # dt = 2 ms
     spec_file.write_text('[[scenarios]]\nname = "stress"\nsensor_delay = 0.005\n')
-    (entry,) = evaluate_lib.load_spec(spec_file)["scenarios"]
+    (entry,) = EvaluationSpec.load(spec_file).scenarios
     with pytest.raises(jaxwbc.ConfigError) as error:
-        evaluate_lib._scenario(entry)
+        entry.load()
     assert error.value.field == "sensor_delay" and error.value.value == 0.005

@@ -15,7 +15,7 @@ import numpy as np
 import pytest
 
 import jaxwbc
-from jaxwbc import export, params_file
+from jaxwbc import export
 from jaxwbc.control import kinematics
 from jaxwbc.export import artifact, packing
 
@@ -160,7 +160,7 @@ def test_example_runs_without_jaxwbc_and_reproduces_the_live_commands(
     produced = np.load(out)
     # The example runs the step's loop in-line (`runtime.IN_LINE_FLAGS`, as `jaxwbc run`
     # does); this process does not: other generated code, a few ulps apart. Bit for bit
-    # under one setting is `jaxwbc replay`'s test of a `jaxwbc run` log (test_deploy).
+    # under one setting is `jaxwbc replay`'s test of a `jaxwbc run` log (test_replay).
     np.testing.assert_allclose(produced["wheel_speeds"], baked_replay[0], rtol=0, atol=1e-12)
     np.testing.assert_allclose(produced["joint_speeds"], baked_replay[1], rtol=0, atol=1e-12)
     np.testing.assert_allclose(produced["joint_speeds"], commands.joint_speeds, atol=1e-12)
@@ -320,13 +320,22 @@ def test_another_jax_is_accepted_where_jax_export_guarantees_it(artifacts, tmp_p
     assert loaded.layouts == header["vectors"]  # it loads either way: a warning, not a refusal
 
 
-def test_params_file_round_trips_and_rejects_unknown_fields(tmp_path):
-    tuned = PARAMS.replace(alpha_a=jnp.asarray(3.5), eta=jnp.asarray(0.7))
-    path = tmp_path / "tuned.json"
-    path.write_text(json.dumps(params_file.to_json(tuned)))
-    loaded = params_file.read(path, jnp.float64)
-    for a, b in zip(jax.tree.leaves(loaded), jax.tree.leaves(tuned), strict=True):
-        np.testing.assert_array_equal(a, b)
-    path.write_text(json.dumps({"alpha_b": 1.0}))
-    with pytest.raises(jaxwbc.ConfigError, match=r"Params\.alpha_b"):
-        params_file.read(path)
+def test_the_runtime_guards_with_the_geometry_the_artifact_carries(artifacts, tmp_path):
+    """`jaxwbc run --artifact` takes the robot's geometry from the artifact's header, so
+    the speed guard's wheel limit (the profile's rim speed over the wheel radius) is that
+    of the robot the step was exported for, not the shipped one's."""
+    from jaxwbc.deploy.backend import ArtifactBackend
+    from jaxwbc.deploy.speed_profile import PROFILES, Guard
+
+    data = artifacts["baked"].read_bytes()
+    header, _ = export.read_header(data)
+    robot = header["robot"] | {"wheel_radius": 0.1}
+    path = tmp_path / "bigger_wheels.jaxwbc"
+    path.write_bytes(_rewrite_header(data, robot=robot))
+    for file, radius in ((artifacts["baked"], float(ROBOT.wheel_radius)), (path, 0.1)):
+        backend = ArtifactBackend(file)
+        assert float(backend.geometry.wheel_radius) == radius
+        profile = PROFILES["collaborative"]
+        guard = Guard(profile, backend.params, backend.geometry)
+        wheel_box = float(np.max(backend.params.get("wheel_speed_max")))
+        assert guard.drive_limits[0] == pytest.approx(min(wheel_box, profile.base_speed / radius))

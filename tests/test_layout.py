@@ -56,7 +56,7 @@ LAYERS = {
     "files": 1, "tables": 1, "runtime": 1, "testing": 1,
     "control": 2,
     "jaxwbc": 3,
-    "params_file": 4, "provenance": 4, "mcap_log": 4,
+    "params_file": 4, "provenance": 4, "mcap_log": 4, "spec_file": 4,
     "sim": 5,
     "evaluate": 6, "export": 6,
     "sweep": 7,

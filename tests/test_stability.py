@@ -164,13 +164,13 @@ def test_the_decelerating_mass_never_exceeds_its_bound(velocity, force, alpha_d,
 @pytest.fixture(scope="module")
 def segment_draws():
     from jaxwbc.evaluate import segments
-    from jaxwbc.evaluate.run import DEFAULT_SEGMENTS
+    from jaxwbc.evaluate.spec import EvaluationSpec
     from jaxwbc.sim import scenario as scenario_lib
     from jaxwbc.sim.loop import rollout
     from jaxwbc.sim.plants import make_plant
 
     # the evaluation's segment figure: 100 draws of seed 0, its longest-segment duration
-    duration = 2.0 + max(DEFAULT_SEGMENTS) / (0.6667 * 0.6) + 3.0
+    duration = 2.0 + max(EvaluationSpec.load(None).segment_lengths) / (0.6667 * 0.6) + 3.0
     text = segments.SEGMENT.format(duration=duration, end=segments.START_X + 0.25)
     scenario = scenario_lib.loads(text)
     keys = jax.random.split(jax.random.key(0), 100)[jnp.array([13, 60])]

@@ -37,11 +37,11 @@ TINY = testing.small_sweep_spec(duration=0.6, settings=12, chunk=4)
 )
 def test_bad_specs_are_refused_naming_the_key(text, field):
     with pytest.raises(ConfigError, match=field.replace(".", r"\.")):
-        spec_lib.loads(text)
+        spec_lib.SweepSpec.loads(text)
 
 
 def test_designs_cover_their_ranges():
-    spec = spec_lib.loads(spec_lib.DEFAULT_SPEC)
+    spec = spec_lib.SweepSpec.loads(spec_lib.DEFAULT_SPEC)
     points = spec.design_points()
     assert set(points) == {"alpha_a", "alpha_d", "beta", "eta"}
     for axis in spec.axes:
@@ -59,7 +59,7 @@ def test_designs_cover_their_ranges():
     lhs = spec_lib.latin_hypercube(50, 3, seed=1)
     for j in range(3):  # one point per stratum on every axis
         np.testing.assert_array_equal(np.sort(np.floor(lhs[:, j] * 50)), np.arange(50))
-    grid = spec_lib.loads("design = 'grid'\n[vary.beta]\nvalues = [0.2, 0.4, 0.6]\n"
+    grid = spec_lib.SweepSpec.loads("design = 'grid'\n[vary.beta]\nvalues = [0.2, 0.4, 0.6]\n"
                           "[vary.eta]\nlow = 0.1\nhigh = 1.0\ncount = 4")  # fmt: skip
     assert grid.settings == 12
     assert len({tuple(p) for p in zip(*grid.design_points().values(), strict=True)}) == 12
@@ -96,7 +96,7 @@ def test_summary_pareto_front_matches_brute_force():
 
 @pytest.fixture(scope="module")
 def uninterrupted(tmp_path_factory):
-    spec = spec_lib.loads(TINY)
+    spec = spec_lib.SweepSpec.loads(TINY)
     table = run_lib.run(spec, tmp_path_factory.mktemp("whole"), progress=False)
     return spec, table.read_text()
 
@@ -124,7 +124,7 @@ def test_an_interrupted_sweep_resumes_to_the_same_table(uninterrupted, tmp_path,
     assert table.read_text() == expected
     rows = expected.strip().splitlines()[1:]
     assert [int(r.split(",")[0]) for r in rows] == list(range(spec.settings))
-    other = spec_lib.loads(TINY.replace("seed = 3", "seed = 4"))
+    other = spec_lib.SweepSpec.loads(TINY.replace("seed = 3", "seed = 4"))
     with pytest.raises(ConfigError, match="spec differs"):
         run_lib.run(other, tmp_path, resume=True, progress=False)
 
@@ -189,7 +189,7 @@ def test_writers_of_one_file_each_rename_a_whole_file_of_their_own(tmp_path):
 
 
 def test_a_2d_grid_sweep_writes_a_heat_map(tmp_path):
-    spec = spec_lib.loads(
+    spec = spec_lib.SweepSpec.loads(
         'scenario = "straight"\nduration = 0.2\ndesign = "grid"\nchunk = 4\n'
         "[vary.alpha_a]\nvalues = [0.0, 10.0]\n[vary.beta]\nvalues = [0.2, 0.8]\n"
     )
@@ -201,12 +201,12 @@ def test_a_2d_grid_sweep_writes_a_heat_map(tmp_path):
 def test_shipped_specs_load_and_the_shuttle_one_is_the_default():
     folder = Path(__file__).resolve().parents[1] / "sweeps"
     specs = {  # the tuning specs are tests/test_tune.py's
-        path.stem: spec_lib.load(path)
+        path.stem: spec_lib.SweepSpec.load(path)
         for path in folder.glob("*.toml")
         if tables.kind_of(files.read_toml(path)) != "tune"
     }
     assert {"paper_gains", "shuttle_gains", "workspace_grid", "tune_shuttle_sweep"} <= set(specs)
-    assert specs["shuttle_gains"].to_json() == spec_lib.load(None).to_json()
+    assert specs["shuttle_gains"].to_json() == spec_lib.SweepSpec.load(None).to_json()
     assert specs["workspace_grid"].settings == 32
 
 

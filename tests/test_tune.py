@@ -17,7 +17,7 @@ from jaxwbc import ConfigError
 from jaxwbc.sweep import tune as tune_lib
 from jaxwbc.sweep import tune_run
 
-SPEC = tune_lib.from_dict(
+SPEC = tune_lib.TuneSpec.from_dict(
     {"scenario": "straight", "duration": 1.2, "steps": 4, "randomisations": 2,
      "held_out": 2, "learning_rate": 0.2, "seed": 1, "method": "gradient"}
 )  # fmt: skip
@@ -77,7 +77,7 @@ def test_reparameterisation_round_trips_and_keeps_every_setting_valid():
     """Every coordinate of the full space: z of the defaults maps back to them, and any z
     at all is a valid setting (beta in (0, 1), clamps on the right side of M_f and D_f,
     R1 < R2, W > 0)."""
-    spec = tune_lib.from_dict({"tune": list(tune_lib.TUNABLE)})
+    spec = tune_lib.TuneSpec.from_dict({"tune": list(tune_lib.TUNABLE)})
     assert len(spec.tune) >= 12
     from jaxwbc import Params
 
@@ -111,7 +111,7 @@ def test_the_robust_loss_is_the_mean_plus_the_cvar_of_the_worst_share():
     and its gradient: 1/n on every draw plus w/k on the worst k."""
     rng = np.random.default_rng(3)
     for n, share, weight in ((10, 0.1, 1.0), (6, 0.1, 2.0), (20, 0.25, 0.5), (7, 1.0, 1.0)):
-        spec = tune_lib.from_dict({"weights": {"cvar": weight, "cvar_share": share}})
+        spec = tune_lib.TuneSpec.from_dict({"weights": {"cvar": weight, "cvar_share": share}})
         losses = rng.normal(size=n) ** 2
         k = max(1, math.ceil(share * n - 1e-9))
         worst = sorted(losses.tolist(), reverse=True)[:k]
@@ -159,7 +159,7 @@ def test_a_loss_over_two_plants_is_the_robust_loss_of_both_plants_runs(monkeypat
             make_plant(name) if name == "kinematic" else StrongSensor(make_plant("kinematic"))
         ),
     )
-    both = tune_lib.from_dict(
+    both = tune_lib.TuneSpec.from_dict(
         {
             "scenario": "straight",
             "duration": SPEC.duration,
@@ -188,7 +188,7 @@ def test_full_space_gradient_matches_central_differences():
     from jaxwbc.sim import scenario as scenario_lib
     from jaxwbc.sim.plants import make_plant
 
-    spec = tune_lib.from_dict({"tune": ["mass_min", "damping_max", "wheel_weight",
+    spec = tune_lib.TuneSpec.from_dict({"tune": ["mass_min", "damping_max", "wheel_weight",
                                         "joint_weight", "smoothing"]})  # fmt: skip
     from jaxwbc import Params
 
@@ -227,7 +227,7 @@ def test_full_space_gradient_matches_central_differences():
 )  # fmt: skip
 def test_bad_tuning_specs_name_the_key(data, key):
     with pytest.raises(ConfigError, match=key):
-        tune_lib.from_dict(data)
+        tune_lib.TuneSpec.from_dict(data)
 
 
 def test_an_interrupted_tuning_resumes_to_the_same_gains(tmp_path, monkeypatch, swept):
@@ -261,10 +261,10 @@ def test_the_shipped_tuning_specs_load_and_the_example_sweep_matches_its_runs():
     from jaxwbc.sweep import spec as spec_lib
 
     sweeps = Path(__file__).resolve().parents[1] / "sweeps"
-    spec = tune_lib.load(sweeps / "tune_effort.toml")
+    spec = tune_lib.TuneSpec.load(sweeps / "tune_effort.toml")
     assert spec.tune == GAINS and spec.steps == 30 and dict(spec.weights)["tracking"] == 10.0
-    shuttle = tune_lib.load(sweeps / "tune_shuttle.toml")
-    sweep = spec_lib.load(sweeps / "tune_shuttle_sweep.toml")
+    shuttle = tune_lib.TuneSpec.load(sweeps / "tune_shuttle.toml")
+    sweep = spec_lib.SweepSpec.load(sweeps / "tune_shuttle_sweep.toml")
     ours = tune_lib._runs(shuttle.scenario, shuttle.duration, shuttle.plants)
     assert tune_lib._runs(sweep.scenario, sweep.duration, sweep.plant) == ours
     assert tuple(axis.field for axis in sweep.axes) == shuttle.tune and not sweep.fixed
@@ -296,7 +296,7 @@ def test_the_evaluation_loss_gradient_matches_central_differences():
     assert_gradient_matches_central_differences(loss_of_gains, gains)
 
 
-POPULATION = tune_lib.from_dict(
+POPULATION = tune_lib.TuneSpec.from_dict(
     {"scenario": "straight", "duration": 0.6, "steps": 3, "randomisations": 2,
      "population": 3, "seed": 2, "selection_draws": 2, "held_out": 3, "method": "gradient",
      "tune": ["alpha_a", "alpha_d", "beta", "eta"], "loss": {"effort_impulse": 0.1}}
@@ -330,9 +330,9 @@ def test_a_population_descends_each_start_on_its_own():
     np.testing.assert_array_equal(np.asarray(z_moved[:2]), np.asarray(z_after[:2]))
     np.testing.assert_array_equal(np.asarray(values_moved[:2]), np.asarray(values[:2]))
     with pytest.raises(ConfigError, match=r"loss\.comfort"):
-        tune_lib.from_dict({"loss": {"comfort": 1.0}})
+        tune_lib.TuneSpec.from_dict({"loss": {"comfort": 1.0}})
     with pytest.raises(ConfigError, match=r"start\.beta\.high"):
-        tune_lib.from_dict({"population": 4, "start": {"beta": {"low": 0.5, "high": 0.2}}})
+        tune_lib.TuneSpec.from_dict({"population": 4, "start": {"beta": {"low": 0.5, "high": 0.2}}})
 
 
 _SPLIT_CHILD = """
@@ -342,7 +342,7 @@ runtime.configure(host_device_count=2)
 import jax, jax.numpy as jnp, numpy as np
 jax.config.update("jax_enable_x64", True)
 from jaxwbc.sweep import tune as tune_lib
-spec = tune_lib.from_dict(json.loads(sys.argv[1]))
+spec = tune_lib.TuneSpec.from_dict(json.loads(sys.argv[1]))
 out = {}
 for way, devices in (("split", None), ("one", tuple(jax.devices()[:1]))):
     _, base, update, optimizer, _ = tune_lib._compiled(spec, devices)
@@ -387,7 +387,7 @@ def swept(tmp_path_factory):
 
     text = testing.small_sweep_spec(duration=SPEC.duration, settings=8, chunk=4)
     out = tmp_path_factory.mktemp("sweep")
-    run_lib.run(spec_lib.loads(text), out, progress=False)
+    run_lib.run(spec_lib.SweepSpec.loads(text), out, progress=False)
     return out
 
 
@@ -403,7 +403,7 @@ def test_the_best_sweep_setting_is_the_one_of_least_tuning_loss(swept):
     weights = {"effort": 0.5, "tracking": 10.0, "tank": 10.0, "violation": 1e3, "faults": 1.0,
                "tank_margin": 0.5, "oscillation": 10.0}  # fmt: skip
     terms = {"jerk_rms": 100.0, "braking_impulse": 3.0, "completion_time": 0.01}
-    spec = tune_lib.from_dict({"scenario": "straight", "duration": SPEC.duration,
+    spec = tune_lib.TuneSpec.from_dict({"scenario": "straight", "duration": SPEC.duration,
                                "weights": weights, "loss": terms})  # fmt: skip
     with open(swept / "results.csv", newline="") as f:
         rows = list(csv.DictReader(f))
@@ -445,7 +445,7 @@ def test_the_best_sweep_setting_is_the_one_of_least_tuning_loss(swept):
      ({"sensor_delay": 0.004}, "kinematic plant", "kinematic plant with readings 4 ms old")],
 )  # fmt: skip
 def test_a_sweep_of_other_runs_is_refused_naming_both(swept, change, theirs, ours):
-    spec = tune_lib.from_dict({"scenario": "straight", "duration": SPEC.duration} | change)
+    spec = tune_lib.TuneSpec.from_dict({"scenario": "straight", "duration": SPEC.duration} | change)
     with pytest.raises(ConfigError, match="--sweep") as raised:
         tune_lib.best_sweep(spec, swept)
     message = str(raised.value)
@@ -456,17 +456,17 @@ def test_a_sweep_of_other_runs_is_refused_naming_both(swept, change, theirs, our
 def test_a_tuning_with_late_readings_simulates_them_and_names_a_bad_delay():
     """`sensor_delay` reaches the tuning's and its evaluation's scenario as whole control
     periods; a delay that is not one is refused, naming the key."""
-    spec = tune_lib.from_dict({"scenario": "straight", "sensor_delay": 0.004})
+    spec = tune_lib.TuneSpec.from_dict({"scenario": "straight", "sensor_delay": 0.004})
     scenario, _ = tune_lib._scenario_and_plants(spec)
     assert scenario.sensor_delay_steps == 2
-    spec = tune_lib.from_dict({"scenario": "straight", "sensor_delay": 0.003})
+    spec = tune_lib.TuneSpec.from_dict({"scenario": "straight", "sensor_delay": 0.003})
     with pytest.raises(ConfigError) as raised:
         tune_lib._scenario_and_plants(spec)
     assert raised.value.field == "sensor_delay"
 
 
 def test_the_guard_restarts_a_diverging_start_from_its_best_point_then_drops_it():
-    spec = tune_lib.from_dict({"population": 3, "restarts": 1, "divergence": 10.0})
+    spec = tune_lib.TuneSpec.from_dict({"population": 3, "restarts": 1, "divergence": 10.0})
     z0 = np.zeros((3, 2))
     guard = tune_lib._Guard.start(z0)
     finite = np.ones((3, 2))
@@ -491,7 +491,7 @@ def test_cmaes_beats_random_search_at_equal_evaluations_on_a_quadratic():
     library must find the minimum that random search at the same count only nears."""
     from jaxwbc.sweep import search
 
-    spec = tune_lib.from_dict({"population": 8, "seed": 4})
+    spec = tune_lib.TuneSpec.from_dict({"population": 8, "seed": 4})
     centre = np.array([0.3, 0.7, 0.45, 0.6])
 
     def losses_of(unit, index):

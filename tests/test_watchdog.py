@@ -1,6 +1,6 @@
 """The safety layer below the controller, on synthetic readings: the watchdog's rules,
 the safe stop's ramp, the configuration's errors, and the speed guard against MuJoCo's
-own velocities. The rules in real time on the simulated robot are in test_deploy.py."""
+own velocities. The rules in real time on the simulated robot are in test_faults.py."""
 
 from __future__ import annotations
 

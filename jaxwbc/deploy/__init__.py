@@ -13,4 +13,9 @@
 - `replay`: a logged run re-run through a controller (`jaxwbc replay`).
 - `ur`, `mir`: the hardware adapters (UR10e through ur_rtde, the MiR base through a
   velocity callback), imported only when used; `hardware` joins them into one robot.
+
+Here "robot" is always the machine the loop talks to (a `RobotInterface`); the
+`jaxwbc.Robot` that describes it (lengths, wheels, the load) is its `geometry`: a
+backend's, the guard's and the adapters' attribute and argument of that name. An
+artifact's geometry is the one it was exported for, read from its header.
 """

@@ -27,6 +27,7 @@ class Backend(Protocol):
     """What `RealTimeLoop` drives: `ArtifactBackend`, `LiveBackend`, or a user's own."""
 
     params: ctl.Params  # the gains it runs with (the speed guard reads their box)
+    geometry: Robot  # the robot's geometry it controls (the speed guard's kinematics)
 
     def describe(self) -> dict:
         """What it is, for the run's log (`replay` rebuilds it from this)."""
@@ -60,6 +61,9 @@ class ArtifactBackend:
         # a baked artifact's own gains (its speed box, for the guard), else those given
         header_params = params_file.from_json(self.loaded.header["params"])
         self.params = header_params if params is None else params
+        # the geometry it was exported for, which the guard's speeds must share
+        robot = self.loaded.header["robot"]
+        self.geometry = Robot(**{name: np.asarray(value) for name, value in robot.items()})
         # committed to the device from the start: an uncommitted state on the first call and
         # the committed output after it would be two jit cache entries (a second compile)
         self._state = jax.device_put(self.loaded.zero_state(), jax.devices()[0])
@@ -94,9 +98,9 @@ class LiveBackend:
     """`jaxwbc.step` with `params`: a `jaxwbc.Controller`, the artifact's packed, in-line
     form compiled in this process (one compile per period)."""
 
-    def __init__(self, params: ctl.Params, robot: Robot | None = None):
+    def __init__(self, params: ctl.Params, geometry: Robot | None = None):
         self.params = params.validate()
-        self.robot = (robot or Robot.mir100_ur10e()).validate()
+        self.geometry = (geometry or Robot.mir100_ur10e()).validate()
         self._controller: Controller | None = None
 
     def describe(self) -> dict:
@@ -105,7 +109,7 @@ class LiveBackend:
     def step(self, obs: ctl.Observation, dt: float, reset: bool):
         obs = jax.tree_util.tree_map(np.asarray, obs)
         if self._controller is None or self._controller.dt != float(dt):
-            self._controller, reset = Controller(self.params, self.robot, dt), True
+            self._controller, reset = Controller(self.params, self.geometry, dt), True
         if reset:
             self._controller.init(obs)
         command = self._controller.step(obs)

@@ -144,14 +144,14 @@ def run_command(args: argparse.Namespace) -> int:
         args.log = time.strftime("run-%Y%m%d-%H%M%S.mcap")
     if Path(args.log).exists():  # checked now, not after the robot is up
         raise FileError(args.log, "the log exists already: choose another path")
-    robot_geometry = Robot.mir100_ur10e()
+    geometry = Robot.mir100_ur10e()
     if args.artifact:
         backend = backend_lib.ArtifactBackend(args.artifact)
         if backend.tunable:  # the profile's box as the parameters it takes
-            backend.set_params(profile.params(backend.params, robot_geometry))
+            backend.set_params(profile.params(backend.params, geometry))
     else:
         params = params_file.read(args.params) if args.params else Params.default()
-        backend = backend_lib.LiveBackend(profile.params(params, robot_geometry), robot_geometry)
+        backend = backend_lib.LiveBackend(profile.params(params, geometry), geometry)
     robot = _robot(args, injected)
     loop = RealTimeLoop(robot, backend, rate=args.rate, watchdog=watchdog, profile=profile,
                         pin=args.pin, realtime=args.realtime)  # fmt: skip

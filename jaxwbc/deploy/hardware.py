@@ -28,10 +28,10 @@ from jaxwbc.deploy.ur import UrArm, wrench_to_world
 class HardwareRobot:
     """The UR10e on the MiR100 (see the module docstring); obstacles are fixed points."""
 
-    def __init__(self, arm: UrArm, base: MirBase, robot: Robot | None = None,
+    def __init__(self, arm: UrArm, base: MirBase, geometry: Robot | None = None,
                  obstacles=None, max_obstacles: int = 4, tcp_in_flange=None):  # fmt: skip
         self.arm, self.base = arm, base
-        self.robot = robot or Robot.mir100_ur10e()
+        self.geometry = geometry or Robot.mir100_ur10e()
         points = np.zeros((0, 3)) if obstacles is None else np.asarray(obstacles, np.float64)
         self.obstacles = np.zeros((max_obstacles, 3))
         self.obstacles[: len(points)] = points
@@ -40,7 +40,7 @@ class HardwareRobot:
 
     def start(self) -> None:
         q, ur_wrench, _ = self.arm.read()
-        wrench_to_world(self.robot, np.zeros(3), q, ur_wrench, self.tcp_in_flange)  # compile
+        wrench_to_world(self.geometry, np.zeros(3), q, ur_wrench, self.tcp_in_flange)  # compile
         deadline = time.perf_counter() + 5.0
         while not np.isfinite(self.base.pose()[1]):
             if time.perf_counter() > deadline:
@@ -53,7 +53,7 @@ class HardwareRobot:
         except RuntimeError as error:  # ur_rtde raises RuntimeError on a lost connection
             raise CommunicationError(f"UR10e: {error}") from error
         pose, pose_stamp = self.base.pose()
-        wrench = wrench_to_world(self.robot, pose, q, ur_wrench, self.tcp_in_flange)
+        wrench = wrench_to_world(self.geometry, pose, q, ur_wrench, self.tcp_in_flange)
         # both drives must have applied a command for it to count (nan: not yet)
         stamps = (self.arm.command_stamp, self.base.command_stamp)
         acknowledged = float("nan") if any(map(math.isnan, stamps)) else min(stamps)

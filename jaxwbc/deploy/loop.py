@@ -38,7 +38,6 @@ import time
 
 import numpy as np
 
-from jaxwbc.control.robot import Robot
 from jaxwbc.deploy import backend as backend_lib
 from jaxwbc.deploy import realtime as realtime_lib
 from jaxwbc.deploy import speed_profile as profile_lib
@@ -144,10 +143,7 @@ class RealTimeLoop:
         )
         self.supervisor = watchdog_lib.Supervisor(self.watchdog.config)
         self.profile = profile or profile_lib.PROFILES["collaborative"]
-        robot_geometry = getattr(backend, "robot", None)  # an artifact's is the shipped one
-        if robot_geometry is None:
-            robot_geometry = Robot.mir100_ur10e()
-        self.guard = profile_lib.Guard(self.profile, backend.params, robot_geometry)
+        self.guard = profile_lib.Guard(self.profile, backend.params, backend.geometry)
         self._last_reading = None
         self.pin = pin
         self.realtime = realtime

@@ -28,20 +28,20 @@ from jaxwbc.control import kinematics
 from jaxwbc.control.robot import Robot
 
 
-def twist_from_wheels(robot: Robot, wheel_speeds) -> tuple[float, float]:
+def twist_from_wheels(geometry: Robot, wheel_speeds) -> tuple[float, float]:
     """(v m/s, omega rad/s) of a differential drive from (left, right) rad/s, in host
     floats: it runs on the loop's thread every period."""
     left, right = (float(w) for w in wheel_speeds)
     return kinematics.unicycle_from_wheels(
-        float(robot.wheel_radius), float(robot.wheel_separation), left, right
+        float(geometry.wheel_radius), float(geometry.wheel_separation), left, right
     )
 
 
-def wheels_from_twist(robot: Robot, v: float, omega: float) -> np.ndarray:
+def wheels_from_twist(geometry: Robot, v: float, omega: float) -> np.ndarray:
     """(left, right) rad/s of a differential drive from (v, omega)."""
     return np.array(
         kinematics.wheels_from_unicycle(
-            float(robot.wheel_radius), float(robot.wheel_separation), v, omega
+            float(geometry.wheel_radius), float(geometry.wheel_separation), v, omega
         )
     )
 
@@ -49,9 +49,9 @@ def wheels_from_twist(robot: Robot, v: float, omega: float) -> np.ndarray:
 class MirBase:
     """The base's side of a hardware robot (see the module docstring)."""
 
-    def __init__(self, send_velocity, robot: Robot | None = None, axis_offset: float = 0.0):
+    def __init__(self, send_velocity, geometry: Robot | None = None, axis_offset: float = 0.0):
         self.send_velocity = send_velocity
-        self.robot = robot or Robot.mir100_ur10e()
+        self.geometry = geometry or Robot.mir100_ur10e()
         self.axis_offset = float(axis_offset)
         self._lock = threading.Lock()
         self._pose = np.full(3, np.nan)
@@ -71,7 +71,7 @@ class MirBase:
             return self._pose.copy(), self._stamp
 
     def send(self, wheel_speeds, stamp: float) -> None:
-        self.send_velocity(*twist_from_wheels(self.robot, wheel_speeds))
+        self.send_velocity(*twist_from_wheels(self.geometry, wheel_speeds))
         self.command_stamp = stamp
 
     def stop(self) -> None:

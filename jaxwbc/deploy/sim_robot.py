@@ -120,7 +120,7 @@ class SimRobot:
             raise ConfigError("command_timeout", command_timeout, "must be > 0 (seconds)")
         self._mujoco = mujoco
         self.scenario = scenario_lib.load(scenario, jnp.float64)
-        self.robot = Robot.mir100_ur10e(jnp.float64)
+        self.geometry = Robot.mir100_ur10e(jnp.float64)
         self.model = model_lib.load_model()
         self.data = mujoco.MjData(self.model)
         self.timestep = float(self.model.opt.timestep)
@@ -157,7 +157,7 @@ class SimRobot:
         )
         # one compiled function for every SimRobot of a process (robot, operator: leaves)
         self._step = functools.partial(
-            _physics_inputs, self.robot, operator_model=self.scenario.operator_model,
+            _physics_inputs, self.geometry, operator_model=self.scenario.operator_model,
             h=self.timestep,
         )  # fmt: skip
         self._lock = threading.Lock()

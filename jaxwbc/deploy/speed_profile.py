@@ -46,11 +46,11 @@ class SpeedProfile:
     tool_speed: float | None  # m/s of the tool point
     end_speed: float | None  # m/s of the plank's far end
 
-    def params(self, params, robot):
+    def params(self, params, geometry):
         """`params` with the QP's speed box no looser than this profile."""
         changes = {}
         if self.base_speed is not None:
-            wheel = self.base_speed / float(robot.wheel_radius)
+            wheel = self.base_speed / float(geometry.wheel_radius)
             changes["wheel_speed_max"] = np.minimum(
                 np.asarray(params.get("wheel_speed_max")), wheel
             )
@@ -60,9 +60,9 @@ class SpeedProfile:
             )
         return params.replace(**changes) if changes else params
 
-    def limits(self, params, robot) -> np.ndarray:
+    def limits(self, params, geometry) -> np.ndarray:
         """(N_WHEELS + N_JOINTS,) the largest |command| allowed per drive, rad/s."""
-        limited = self.params(params, robot)
+        limited = self.params(params, geometry)
         return np.concatenate([
             np.broadcast_to(np.asarray(limited.get("wheel_speed_max")), (N_WHEELS,)),
             np.broadcast_to(np.asarray(limited.get("joint_speed_max")), (N_JOINTS,)),
@@ -91,12 +91,12 @@ def get(name: str) -> SpeedProfile:
 class Guard:
     """The last line before the drives (see the module docstring)."""
 
-    def __init__(self, profile: SpeedProfile, params, robot):
-        self.profile, self.robot = profile, robot
-        self.drive_limits = profile.limits(params, robot)
+    def __init__(self, profile: SpeedProfile, params, geometry):
+        self.profile, self.geometry = profile, geometry
+        self.drive_limits = profile.limits(params, geometry)
         self._cartesian = profile.tool_speed is not None or profile.end_speed is not None
         # the geometry compiled in: a call passes three small arrays, not the Robot pytree
-        self._point_speeds = jax.jit(functools.partial(point_speeds, robot))
+        self._point_speeds = jax.jit(functools.partial(point_speeds, geometry))
 
     def ratio(self, command: RobotCommand, reading, speeds=None) -> float:
         """How far over its limits the command is (<= 1: within them). `speeds`: the
@@ -106,7 +106,7 @@ class Guard:
         ratio = float(np.max(np.abs(u) / self.drive_limits))
         if self.profile.yaw_rate is not None:
             _, yaw = unicycle_from_wheels(
-                float(self.robot.wheel_radius), float(self.robot.wheel_separation), u[0], u[1]
+                float(self.geometry.wheel_radius), float(self.geometry.wheel_separation), u[0], u[1]
             )
             ratio = max(ratio, abs(yaw) / self.profile.yaw_rate)
         if self._cartesian and (reading is not None or speeds is not None):

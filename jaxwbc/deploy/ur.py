@@ -69,17 +69,17 @@ def import_rtde():
     return rtde_control, rtde_receive
 
 
-def wrench_to_world(robot: Robot, base_pose, q_arm, ur_wrench, tcp_in_flange=None) -> np.ndarray:
+def wrench_to_world(geometry: Robot, base_pose, q_arm, ur_wrench, tcp_in_flange=None) -> np.ndarray:
     """(6,) the controller's wrench (world frame, about the tool point) from UR's reading.
 
     Args:
         ur_wrench: (6,) `getActualTCPForce`: N in the arm base frame, N m about the TCP.
         tcp_in_flange: (3,) m, the TCP set in the UR's installation, in the flange frame
-            (None: the controller's tool point, `robot.p_flange_tool`).
+            (None: the controller's tool point, `geometry.p_flange_tool`).
     """
-    tcp = robot.p_flange_tool if tcp_in_flange is None else tcp_in_flange
+    tcp = geometry.p_flange_tool if tcp_in_flange is None else tcp_in_flange
     args = (np.asarray(a, np.float64) for a in (base_pose, q_arm, ur_wrench, tcp))
-    return np.asarray(_wrench_to_world(robot, *args))
+    return np.asarray(_wrench_to_world(geometry, *args))
 
 
 @jax.jit

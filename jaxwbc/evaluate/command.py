@@ -4,7 +4,7 @@ from __future__ import annotations
 
 import argparse
 
-from jaxwbc.evaluate.run import PRESETS
+from jaxwbc.evaluate.spec import PRESETS
 from jaxwbc.sim.plants import PLANTS
 
 
@@ -26,7 +26,7 @@ def add_parser(add_command) -> None:
                         help="a parameter file to compare too (repeatable)")  # fmt: skip
     parser.add_argument("--plant", default=None, choices=PLANTS,
                         help="override the spec's plant (none: the spec's)")  # fmt: skip
-    parser.add_argument("--preset", default=None, choices=PRESETS,
+    parser.add_argument("--preset", default=None, choices=tuple(PRESETS),
                         help="override the spec's preset (none: the spec's)")  # fmt: skip
     parser.add_argument("--draws", type=int, default=None, metavar="N",
                         help="override the spec's operator draws per scenario")  # fmt: skip
@@ -34,15 +34,18 @@ def add_parser(add_command) -> None:
 
 
 def run(args: argparse.Namespace) -> int:
+    import dataclasses
+
     from jaxwbc.errors import ConfigError
     from jaxwbc.evaluate import run as run_lib
+    from jaxwbc.evaluate.spec import EvaluationSpec
 
-    spec = run_lib.load_spec(args.spec)
-    for key in ("plant", "preset", "draws"):
-        if getattr(args, key) is not None:
-            spec[key] = getattr(args, key)
-    if spec["draws"] < 2:
-        raise ConfigError("--draws", spec["draws"], "an integer >= 2")
+    overrides = {k: getattr(args, k) for k in ("plant", "preset", "draws")}
+    spec = dataclasses.replace(
+        EvaluationSpec.load(args.spec), **{k: v for k, v in overrides.items() if v is not None}
+    )
+    if spec.draws < 2:
+        raise ConfigError("--draws", spec.draws, "an integer >= 2")
     run_lib.evaluate(spec, args.out, args.params or ())
     print(f"wrote {args.out}/pairs.csv, report.json, report.md, figures/")
     return 0

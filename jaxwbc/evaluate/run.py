@@ -20,21 +20,7 @@ M = M_f, D = D_f throughout), `variable` (the preset itself) and one per paramet
     segments.json the effort-impulse ratio of one straight segment per length
     run.json      provenance
 
-Spec (TOML; every key optional):
-
-    preset = "default"          # or "paper": Params.paper() (W = I, arm-only row, vector law),
-                                # or "paper_twist": Params.paper_twist() (W = I over (v, omega))
-    plant = "kinematic"         # or "mjx"
-    draws = 100
-    seed = 0
-    resamples = 2000            # bootstrap resamples
-    segment_lengths = [0.125, 0.25, 0.5, 1, 2, 4]   # m; [] for none (a file's default)
-    [[scenarios]]
-    name = "corridor"           # built-in name or scenario file
-    operator = "goal_directed"  # optional: override the scenario's operator model
-    duration = 30.0             # optional: override its duration (s)
-    sensor_delay = 0.004        # optional: the age of every reading the controller gets
-                                # (s, whole control periods; a robot's sensor latency)
+The spec is `jaxwbc.evaluate.spec.EvaluationSpec`.
 """
 
 from __future__ import annotations
@@ -49,87 +35,21 @@ import jax
 import jax.numpy as jnp
 import numpy as np
 
-from jaxwbc import files, params_file, provenance, tables
+from jaxwbc import files, params_file, provenance
 from jaxwbc.control import oscillation
-from jaxwbc.control.controller import Params
 from jaxwbc.errors import ConfigError
 from jaxwbc.evaluate import plots, segments
 from jaxwbc.evaluate.bootstrap import paired_ratio
-from jaxwbc.sim import operator as operator_lib
-from jaxwbc.sim import scenario as scenario_lib
+from jaxwbc.evaluate.spec import PRESETS, EvaluationSpec
 from jaxwbc.sim.batch import batched, draw_keys, padded_indices
 from jaxwbc.sim.loop import rollout
 from jaxwbc.sim.metrics import AUDIT_TOLERANCE
-from jaxwbc.sim.plants import PLANTS, make_plant
-
-PRESETS = ("default", "paper", "paper_twist")
-DEFAULT_SPEC = """
-# The default evaluation: corridor and shuttle with the goal-directed operator, and the
-# impulse test, on the kinematic plant.
-preset = "default"
-plant = "kinematic"
-draws = 100
-seed = 0
-[[scenarios]]
-name = "corridor"
-operator = "goal_directed"
-duration = 30.0
-[[scenarios]]
-name = "shuttle"
-[[scenarios]]
-name = "impulse"
-"""
-DEFAULT_SEGMENTS = (0.125, 0.25, 0.5, 1.0, 2.0, 4.0)  # m: the benefit-vs-duration figure
-_TOP_KEYS = {"preset", "plant", "draws", "seed", "resamples", "scenarios", "segment_lengths"}
-_SCENARIO_KEYS = {"name", "operator", "duration", "sensor_delay"}
-
-
-def load_spec(path: str | Path | None) -> dict:
-    """The validated spec (a dict) from a file, or the default one."""
-    source = "default evaluation spec" if path is None else str(path)
-    text = DEFAULT_SPEC if path is None else files.read_text(path, "evaluation spec")
-    data = files.parse_toml(text, source)
-    tables.require_kind(data, "scenarios", source)
-    top = tables.Table(data, allowed=_TOP_KEYS)
-    raw = top.get("scenarios", [])
-    if not isinstance(raw, list) or not raw:
-        raise ConfigError("scenarios", raw, "at least one [[scenarios]] table")
-    scenarios = []
-    for i, item in enumerate(raw):
-        table = tables.Table(item, f"scenarios[{i}].", _SCENARIO_KEYS)
-        if "name" not in table:
-            raise ConfigError(f"scenarios[{i}].name", None, "required: a built-in name or a file")
-        scenarios.append({
-            "name": table.string("name", None),
-            "operator": table.choice("operator", None, (None, *operator_lib.MODELS)),
-            "duration": table.optional_number("duration", gt=0),
-            "sensor_delay": table.optional_number("sensor_delay", ge=0),
-        })  # fmt: skip
-    return {
-        "preset": top.choice("preset", "default", PRESETS),
-        "plant": top.choice("plant", "kinematic", PLANTS),
-        "draws": top.integer("draws", 100, ge=2),
-        "seed": top.integer("seed", 0, ge=0),
-        "resamples": top.integer("resamples", 2000, ge=100),
-        "scenarios": scenarios,
-        "segment_lengths": _lengths(top, path is None),
-    }
-
-
-def _lengths(top, default: bool) -> list[float]:
-    raw = top.get("segment_lengths", list(DEFAULT_SEGMENTS) if default else [])
-    if not isinstance(raw, list):
-        raise ConfigError("segment_lengths", raw, "a list of lengths in metres (or [])")
-    return [tables.Table({"length": v}, f"segment_lengths[{i}].").number("length", None, gt=0,
-                                                                           le=6.0)
-            for i, v in enumerate(raw)]  # fmt: skip
+from jaxwbc.sim.plants import make_plant
 
 
 def controllers(preset: str, params_files=(), dtype=None) -> dict:
     """{name: Params}: fixed, variable, and one per parameter file (validated)."""
-    base = {"default": Params.default, "paper": Params.paper, "paper_twist": Params.paper_twist}[
-        preset
-    ](dtype)
+    base = PRESETS[preset](dtype)
     found = {"fixed": base.fixed_admittance(), "variable": base}
     for path in params_files:
         name = Path(path).stem
@@ -137,13 +57,6 @@ def controllers(preset: str, params_files=(), dtype=None) -> dict:
             raise ConfigError("--params", str(path), f"a file name other than {sorted(found)}")
         found[name] = params_file.read(path, dtype)
     return found
-
-
-def _scenario(entry: dict):
-    return scenario_lib.load(
-        entry["name"], operator_model=entry["operator"], duration=entry["duration"],
-        sensor_delay=entry.get("sensor_delay"),
-    )  # fmt: skip
 
 
 def simulate(scenario, plant, named_params: dict, keys, devices=None):
@@ -178,13 +91,15 @@ def scalar_columns(metrics) -> dict[str, np.ndarray]:
             if np.ndim(value) == 2}  # fmt: skip
 
 
-def evaluate(spec: dict, out: str | Path, params_files=(), progress: bool = True) -> dict:
+def evaluate(spec: EvaluationSpec, out: str | Path, params_files=(), progress: bool = True) -> dict:
     """Run the evaluation `spec` into `out`; return the report (module docstring)."""
-    named = controllers(spec["preset"], params_files)
+    named = controllers(spec.preset, params_files)
     return evaluate_controllers(spec, out, named, progress=progress)
 
 
-def evaluate_controllers(spec: dict, out: str | Path, named: dict, *, progress=True) -> dict:
+def evaluate_controllers(
+    spec: EvaluationSpec, out: str | Path, named: dict, *, progress=True
+) -> dict:
     """`evaluate` with the controllers given ({name: Params}, one of them "fixed", the
     baseline of every ratio; "ratio" is the "variable" one's when there is one)."""
 
@@ -192,26 +107,26 @@ def evaluate_controllers(spec: dict, out: str | Path, named: dict, *, progress=T
         raise ConfigError("controllers", sorted(named), "must include 'fixed', the baseline")
     out = Path(out)
     out.mkdir(parents=True, exist_ok=True)
-    scenarios = [_scenario(entry) for entry in spec["scenarios"]]  # errors before compiling
-    provenance.record(out, "evaluate", spec_text=json.dumps(spec, sort_keys=True),
+    scenarios = [entry.load() for entry in spec.scenarios]  # errors before compiling
+    provenance.record(out, "evaluate", spec_text=spec.to_json(),
                       controllers=list(named), devices=len(jax.devices()))  # fmt: skip
-    plant = make_plant(spec["plant"])
+    plant = make_plant(spec.plant)
     report, rows, traces, stability = {}, [], {}, {}
     for s, scenario in enumerate(scenarios):
         began = time.perf_counter()
-        keys = draw_keys(spec["seed"], s, count=spec["draws"])
+        keys = draw_keys(spec.seed, s, count=spec.draws)
         metrics, force, speed = simulate(scenario, plant, named, keys)
         columns = scalar_columns(metrics)
         report[scenario.name] = _scenario_report(columns, list(named), spec)
         for c, name in enumerate(named):
-            for d in range(spec["draws"]):
+            for d in range(spec.draws):
                 rows.append({"scenario": scenario.name, "draw": d, "controller": name,
                              **{m: float(v[c, d]) for m, v in columns.items()}})  # fmt: skip
         traces[scenario.name] = (scenario, force, speed)
         stability[scenario.name] = stability_report(columns, list(named))
         if progress:
             e = report[scenario.name]["effort_impulse"]["ratio"]
-            print(f"{scenario.name}: {spec['draws']} draws x {len(named)} controllers in "
+            print(f"{scenario.name}: {spec.draws} draws x {len(named)} controllers in "
                   f"{time.perf_counter() - began:.0f} s; effort impulse vs fixed "
                   f"{e['point']:.3f} [{e['ci_low']:.3f}, {e['ci_high']:.3f}]")  # fmt: skip
             for name, entry in stability[scenario.name].items():
@@ -224,10 +139,10 @@ def evaluate_controllers(spec: dict, out: str | Path, named: dict, *, progress=T
     files.atomic_write(out / "report.md", markdown(report, spec, stability))
 
     plots.write_all(out / "figures", traces, list(named))
-    if spec.get("segment_lengths") and "variable" in named:
+    if spec.segment_lengths and "variable" in named:
         began = time.perf_counter()
         result = segments.benefit_vs_segment(
-            named, spec["segment_lengths"], spec["draws"], spec["seed"], spec["plant"]
+            named, spec.segment_lengths, spec.draws, spec.seed, spec.plant
         )
         files.atomic_write(out / "segments.json", json.dumps(result, indent=1))
         segments.plot(result, out / "figures" / "benefit_vs_segment.png")
@@ -270,7 +185,7 @@ def stability_report(columns: dict, names: list[str]) -> dict:
     return result
 
 
-def _scenario_report(columns: dict, names: list[str], spec: dict) -> dict:
+def _scenario_report(columns: dict, names: list[str], spec: EvaluationSpec) -> dict:
     fixed = names.index("fixed")
     headline = "variable" if "variable" in names else next(n for n in names if n != "fixed")
     result = {}
@@ -279,8 +194,8 @@ def _scenario_report(columns: dict, names: list[str], spec: dict) -> dict:
         for c, name in enumerate(names):
             if name == "fixed":
                 continue
-            ratio = paired_ratio(values[c], values[fixed], resamples=spec["resamples"],
-                                 seed=spec["seed"])  # fmt: skip
+            ratio = paired_ratio(values[c], values[fixed], resamples=spec.resamples,
+                                 seed=spec.seed)  # fmt: skip
             ratios[name] = ratio._asdict()
         finite = np.isfinite(values)
         result[metric] = {
@@ -317,9 +232,9 @@ REPORTED = (
 )  # fmt: skip
 
 
-def markdown(report: dict, spec: dict, stability: dict | None = None) -> str:
+def markdown(report: dict, spec: EvaluationSpec, stability: dict | None = None) -> str:
     """The report as Markdown tables, one per scenario."""
-    lines = [f"Preset `{spec['preset']}`, {spec['plant']} plant, {spec['draws']} operator "
+    lines = [f"Preset `{spec.preset}`, {spec.plant} plant, {spec.draws} operator "
              f"draws per scenario (the same draws for every controller); ratio = mean / fixed "
              f"mean with a paired bootstrap 95% CI.", ""]  # fmt: skip
     for scenario, metrics in report.items():

@@ -60,7 +60,7 @@ def add_tune_parser(add_command) -> None:
 def run_tune(args: argparse.Namespace) -> int:
     from jaxwbc.sweep import tune, tune_run
 
-    spec = tune.load(args.spec)
+    spec = tune.TuneSpec.load(args.spec)
     report = tune_run.tune(spec, args.out, resume=args.resume, sweep=args.sweep,
                        progress=not args.no_progress, baselines=args.baselines)  # fmt: skip
     if report.get("loss"):
@@ -95,7 +95,7 @@ def run(args: argparse.Namespace) -> int:
     from jaxwbc.sweep import run as run_lib
     from jaxwbc.sweep import spec as spec_lib
 
-    spec = spec_lib.load(args.spec)
+    spec = spec_lib.SweepSpec.load(args.spec)
     table = run_lib.run(
         spec, args.out, resume=args.resume, progress=not args.no_progress, ray=args.ray,
         task_cpus=args.task_cpus,

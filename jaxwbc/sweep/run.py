@@ -44,7 +44,7 @@ from jaxwbc.sim.loop import rollout
 from jaxwbc.sim.plants import make_plant
 from jaxwbc.sweep import claims as claims_lib
 from jaxwbc.sweep import cluster
-from jaxwbc.sweep.spec import Spec, batch_params
+from jaxwbc.sweep.spec import SweepSpec, batch_params
 
 # Metrics where larger is better; every other metric is minimised.
 MAXIMISED = {"distance_min", "tank_min"}
@@ -70,7 +70,7 @@ def _metric_columns(metrics) -> dict[str, np.ndarray]:
     return columns
 
 
-def _evaluator(spec: Spec, devices):
+def _evaluator(spec: SweepSpec, devices):
     """The compiled chunk function: Params batch (chunk,) -> Metrics batch (chunk,).
 
     Cached on what it depends on, so a resumed or repeated sweep in the same process
@@ -95,19 +95,19 @@ def _cached_evaluator(scenario_name, plant_name, duration, randomisations, devic
     return batched(one, list(devices)), scenario
 
 
-def _keys(spec: Spec, indices: np.ndarray):
+def _keys(spec: SweepSpec, indices: np.ndarray):
     per_setting = jax.vmap(lambda i: draw_keys(spec.seed, i, count=spec.randomisations))
     return per_setting(np.asarray(indices))
 
 
-def chunk_layout(spec: Spec) -> tuple[int, int]:
+def chunk_layout(spec: SweepSpec) -> tuple[int, int]:
     """(settings per chunk, number of chunks): a function of the spec alone, so every
     driver and worker on a directory agrees on which settings chunk c holds."""
     chunk = min(spec.chunk, spec.settings)
     return chunk, math.ceil(spec.settings / chunk)
 
 
-def compute_chunk(spec: Spec, index: int, devices) -> dict[str, np.ndarray]:
+def compute_chunk(spec: SweepSpec, index: int, devices) -> dict[str, np.ndarray]:
     """The metric columns of chunk `index`'s settings, computed on `devices`.
 
     Every chunk evaluates the same number of lanes (the chunk size rounded up to a
@@ -125,7 +125,7 @@ def compute_chunk(spec: Spec, index: int, devices) -> dict[str, np.ndarray]:
 
 
 def run(
-    spec: Spec,
+    spec: SweepSpec,
     out: str | Path,
     *,
     resume: bool = False,
@@ -190,7 +190,7 @@ POLL_S = 0.5  # s: how often a driver with nothing left to claim looks for other
 class _Driver:
     """One driver's view of a sweep directory: what is missing, claims, finished chunks."""
 
-    def __init__(self, spec: Spec, out: Path, stale_after: float, progress: bool):
+    def __init__(self, spec: SweepSpec, out: Path, stale_after: float, progress: bool):
         self.spec = spec
         self.folder = out / "chunks"
         self.log = out / "chunks.log"
@@ -295,7 +295,7 @@ class _Progress:
         self.bar.close()
 
 
-def _assemble(spec: Spec, out: Path, params, n_chunks: int) -> Path:
+def _assemble(spec: SweepSpec, out: Path, params, n_chunks: int) -> Path:
     parts = [np.load(_chunk_path(out / "chunks", c)) for c in range(n_chunks)]
     setting = np.concatenate([p["setting"] for p in parts])
     if not np.array_equal(setting, np.arange(spec.settings)):

@@ -27,17 +27,16 @@ from __future__ import annotations
 
 import dataclasses
 import itertools
-import json
-from pathlib import Path
 
 import jax
 import jax.numpy as jnp
 import numpy as np
 
-from jaxwbc import files, tables
+from jaxwbc import tables
 from jaxwbc.control.controller import Params
 from jaxwbc.errors import ConfigError
 from jaxwbc.sim.plants import DEFAULT_PLANT, PLANTS
+from jaxwbc.spec_file import SpecFile
 
 DESIGNS = ("grid", "halton", "latin")
 _TOP_KEYS = {
@@ -98,7 +97,10 @@ class Axis:
 
 
 @dataclasses.dataclass(frozen=True)
-class Spec:
+class SweepSpec(SpecFile):
+    KIND = "sweep spec"
+    DEFAULT = DEFAULT_SPEC
+
     scenario: str
     plant: str
     design: str
@@ -110,19 +112,9 @@ class Spec:
     axes: tuple[Axis, ...]
     fixed: dict
 
-    def to_json(self) -> str:
-        """Canonical text of the spec: what `--resume` compares."""
-        return json.dumps(dataclasses.asdict(self), sort_keys=True)
-
     @classmethod
-    def from_json(cls, text: str, source: str = "spec.json") -> Spec:
-        """The spec of `to_json`'s text (a sweep directory's spec.json)."""
-        data = files.parse_json(text, source)
-        axes = tuple(
-            Axis(**{**axis, "values": None if axis["values"] is None else tuple(axis["values"])})
-            for axis in data.pop("axes")
-        )
-        return cls(**data, axes=axes)
+    def from_dict(cls, data: dict, source: str = "sweep spec") -> SweepSpec:
+        return _from_dict(data, source)
 
     def design_points(self) -> dict[str, np.ndarray]:
         """{field: (settings,) values} of every varied field."""
@@ -152,7 +144,7 @@ def latin_hypercube(n: int, d: int, seed: int) -> np.ndarray:
     return qmc.LatinHypercube(d, rng=np.random.default_rng(seed)).random(n)
 
 
-def from_dict(data: dict, source: str = "sweep spec") -> Spec:
+def _from_dict(data: dict, source: str) -> SweepSpec:
     """Validate a parsed spec; every error names its key."""
     tables.require_kind(data, "vary", source)
     top = tables.Table(data, allowed=_TOP_KEYS)
@@ -196,7 +188,7 @@ def from_dict(data: dict, source: str = "sweep spec") -> Spec:
     fixed = top.get("fixed", {})
     if not isinstance(fixed, dict):
         raise ConfigError("fixed", fixed, "a table of Params overrides")
-    spec = Spec(
+    spec = SweepSpec(
         scenario=top.string("scenario", "corridor"),
         plant=plant,
         design=design,
@@ -223,18 +215,7 @@ def _scalar_field(name: str, scalar: tuple[str, ...], where: str) -> str:
     return flat
 
 
-def loads(text: str, source: str = "sweep spec") -> Spec:
-    return from_dict(files.parse_toml(text, source), source)
-
-
-def load(path: str | Path | None) -> Spec:
-    """A spec file, or the built-in default sweep when `path` is None."""
-    if path is None:
-        return loads(DEFAULT_SPEC, "default sweep spec")
-    return loads(files.read_text(path, "sweep spec"), str(path))
-
-
-def batch_params(spec: Spec, dtype=None):
+def batch_params(spec: SweepSpec, dtype=None):
     """(settings,) batch of validated `Params`: the defaults, `fixed`, then each point."""
 
     base = Params.default(dtype, **spec.fixed)

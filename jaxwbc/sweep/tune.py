@@ -107,6 +107,7 @@ from jaxwbc.sim import scenario as scenario_lib
 from jaxwbc.sim.batch import devices_for, draw_keys, split_over
 from jaxwbc.sim.metrics import Metrics
 from jaxwbc.sim.plants import DEFAULT_PLANT, PLANTS, make_plant
+from jaxwbc.spec_file import SpecFile
 from jaxwbc.sweep import spec as sweep_spec_lib
 from jaxwbc.sweep.spec import halton
 
@@ -173,8 +174,18 @@ TUNABLE = tuple(COORDINATES)
 START_RANGES = {name: (c.low, c.high) for name, c in COORDINATES.items()}
 
 
+DEFAULT_SPEC = """
+# The default tuning: the four adaptation gains on a straight walk; every other key takes
+# its default (the module docstring).
+tune = ["alpha_a", "alpha_d", "beta", "eta"]
+"""
+
+
 @dataclasses.dataclass(frozen=True)
-class TuneSpec:
+class TuneSpec(SpecFile):
+    KIND = "tuning spec"
+    DEFAULT = DEFAULT_SPEC
+
     scenario: str = "straight"
     plants: tuple[str, ...] = (DEFAULT_PLANT,)  # every draw runs on each
     duration: float | None = 6.0
@@ -200,11 +211,12 @@ class TuneSpec:
     budget: float | None = None  # simulated s of a baseline run alone (None: the
     #   population's steps x starts x draws x duration x GRADIENT_COST)
 
-    def to_json(self) -> str:
-        return json.dumps(dataclasses.asdict(self), sort_keys=True)
+    @classmethod
+    def from_dict(cls, data: dict, source: str = "tuning spec") -> TuneSpec:
+        return _from_dict(data, source)
 
 
-def from_dict(data: dict, source: str = "tuning spec") -> TuneSpec:
+def _from_dict(data: dict, source: str) -> TuneSpec:
     tables.require_kind(data, "tune", source)
     top = tables.Table(data, allowed=_KEYS)
     raw = top.get("tune", list(TuneSpec.tune))
@@ -282,12 +294,6 @@ def _plants(value, options: tuple[str, ...]) -> tuple[str, ...]:
     ):
         raise ConfigError("plant", value, f"one of {options} or a list of distinct ones")
     return tuple(names)
-
-
-def load(path: str | Path | None) -> TuneSpec:
-    if path is None:
-        return TuneSpec()
-    return from_dict(files.read_toml(path, "tuning spec"), str(path))
 
 
 # --- reparameterisation ------------------------------------------------------------------
@@ -711,7 +717,7 @@ def best_sweep(spec: TuneSpec, sweep: str | Path):
 
     folder = Path(sweep)
     text = files.read_text(folder / "spec.json", "sweep spec (is --sweep a sweep directory?)")
-    swept = sweep_spec_lib.Spec.from_json(text)
+    swept = sweep_spec_lib.SweepSpec.from_json(text)
     theirs = _runs(swept.scenario, swept.duration, swept.plant)
     ours = _runs(spec.scenario, spec.duration, spec.plants, spec.sensor_delay)
     if theirs != ours:

@@ -16,6 +16,7 @@ import numpy as np
 
 from jaxwbc import files, params_file, provenance
 from jaxwbc.evaluate import run as evaluate_lib
+from jaxwbc.evaluate.spec import EvaluatedScenario, EvaluationSpec
 from jaxwbc.sweep import search
 from jaxwbc.sweep import tune as tune_lib
 
@@ -96,13 +97,11 @@ def _evaluation(spec: tune_lib.TuneSpec, out: Path, candidates: dict) -> dict:
     named = {"fixed": candidates["defaults"].fixed_admittance(), **candidates}
     reports = {}
     for plant in spec.plants:
-        evaluation = {
-            "preset": "default", "plant": plant, "draws": spec.evaluation_draws,
-            "seed": spec.seed + 1_000_003,  # never the training draws' stream
-            "resamples": 2000,
-            "scenarios": [{"name": spec.scenario, "operator": None, "duration": spec.duration,
-                           "sensor_delay": spec.sensor_delay}],
-        }  # fmt: skip
+        evaluation = EvaluationSpec(
+            scenarios=(EvaluatedScenario(spec.scenario, None, spec.duration, spec.sensor_delay),),
+            plant=plant, draws=spec.evaluation_draws,
+            seed=spec.seed + 1_000_003,  # never the training draws' stream
+        )  # fmt: skip
         folder = out / "evaluation" / (plant if len(spec.plants) > 1 else "")
         report = evaluate_lib.evaluate_controllers(evaluation, folder, named)
         reports[plant] = next(iter(report.values()))
