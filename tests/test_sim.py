@@ -275,8 +275,10 @@ def test_rollout_is_differentiable_with_checkpointing():
         params = jaxwbc.Params.default().replace(alpha_a=alpha_a)
         return loop.rollout(scenario, params, KINEMATIC, checkpoint=True)[0].effort_mean
 
-    gradient = jax.jit(jax.grad(effort))(jnp.asarray(10.0))
-    value = jax.jit(effort)
+    # one compile: the differences' values come from the gradient's program
+    both = jax.jit(jax.value_and_grad(effort))
+    gradient = both(jnp.asarray(10.0))[1]
+    value = lambda alpha_a: both(alpha_a)[0]  # noqa: E731
     h = 1e-3
     central = (value(jnp.asarray(10.0 + h)) - value(jnp.asarray(10.0 - h))) / (2 * h)
     assert abs(float(gradient)) > 1e-4  # the operator is moving: the effect is not zero

@@ -33,10 +33,17 @@ start_delay = 0.1
 """
 
 
+def _gradient_and_value(loss, at):
+    """(the gradient at `at`, the loss as a function): one compile for both, the values
+    of the differences from the same program as the gradient's (a rollout's compile
+    costs far more than running it twice)."""
+    both = jax.jit(jax.value_and_grad(loss))
+    return np.asarray(both(at)[1]), lambda x: both(x)[0]
+
+
 def assert_gradient_matches_central_differences(loss_of_gains, gains) -> None:
     """jax.grad against central differences (step 1e-4 relative), gain by gain."""
-    gradient = np.asarray(jax.jit(jax.grad(loss_of_gains))(gains))
-    value = jax.jit(loss_of_gains)
+    gradient, value = _gradient_and_value(loss_of_gains, gains)
     for i, name in enumerate(GAINS):
         h = 1e-4 * max(1.0, float(gains[i]))
         step = jnp.zeros(len(gains)).at[i].set(h)
@@ -152,8 +159,8 @@ def test_a_loss_over_two_plants_is_the_robust_loss_of_both_plants_runs(monkeypat
             return 1.5 * self.inner.wrench(state, sense, hand_force)
 
     make_plant = plant_lib.make_plant
-    monkeypatch.setattr(
-        plant_lib,
+    monkeypatch.setattr(  # where the tuning looks it up
+        tune_lib,
         "make_plant",
         lambda name: (
             make_plant(name) if name == "kinematic" else StrongSensor(make_plant("kinematic"))
@@ -167,10 +174,11 @@ def test_a_loss_over_two_plants_is_the_robust_loss_of_both_plants_runs(monkeypat
             "plant": ["kinematic", "mjx"],
         }
     )
+    assert isinstance(tune_lib._scenario_and_plants(both)[1][1], StrongSensor)  # not MJX
     keys = tune_lib._keys(both, tune_lib.TRAIN, 0, both.randomisations)
     params = Params.default().replace(alpha_a=7.0)
-    value, (losses, metrics) = tune_lib.make_loss(both)[1](params, keys)
-    alone = [tune_lib.make_loss(dataclasses.replace(both, plants=(name,)))[1](params, keys)
+    value, (losses, metrics) = jax.jit(tune_lib.make_loss(both)[1])(params, keys)
+    alone = [jax.jit(tune_lib.make_loss(dataclasses.replace(both, plants=(name,)))[1])(params, keys)
              for name in both.plants]  # fmt: skip
     expected = np.concatenate([np.asarray(one[1][0]) for one in alone])
     np.testing.assert_allclose(np.asarray(losses), expected, rtol=1e-9)
@@ -203,8 +211,7 @@ def test_full_space_gradient_matches_central_differences():
 
     z0 = jnp.asarray(tune_lib.values_to_unconstrained(spec, np.array([0.4, 3.0, 0.004, 1.2,
                                                                      0.02])))  # fmt: skip
-    gradient = np.asarray(jax.jit(jax.grad(loss_of_z))(z0))
-    value = jax.jit(loss_of_z)
+    gradient, value = _gradient_and_value(loss_of_z, z0)
     for i, name in enumerate(spec.tune):
         h = 1e-4
         step = jnp.zeros(len(z0)).at[i].set(h)
