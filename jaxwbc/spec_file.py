@@ -5,7 +5,8 @@ A spec is a frozen dataclass that subclasses `SpecFile`. It is read from TOML (`
 naming the key (through `tables.Table`). Without a file, `load(None)` reads the class's
 built-in `DEFAULT` text, so the default run goes through the same validation as a user's
 file. A spec is compared and recorded by its canonical JSON text (`to_json`: what
-`--resume` compares and `run.json` holds), and `from_json` rebuilds the same spec from it.
+`--resume` compares, a sweep directory's spec.json, the SHA-256 in `run.json`), and
+`from_json` rebuilds the same spec from it.
 """
 
 from __future__ import annotations

@@ -323,7 +323,8 @@ def test_another_jax_is_accepted_where_jax_export_guarantees_it(artifacts, tmp_p
 def test_the_runtime_guards_with_the_geometry_the_artifact_carries(artifacts, tmp_path):
     """`jaxwbc run --artifact` takes the robot's geometry from the artifact's header, so
     the speed guard's wheel limit (the profile's rim speed over the wheel radius) is that
-    of the robot the step was exported for, not the shipped one's."""
+    of the robot the step was exported for, not the shipped one's; a header without the
+    whole geometry is refused in one line."""
     from jaxwbc.deploy.backend import ArtifactBackend
     from jaxwbc.deploy.speed_profile import PROFILES, Guard
 
@@ -339,3 +340,7 @@ def test_the_runtime_guards_with_the_geometry_the_artifact_carries(artifacts, tm
         guard = Guard(profile, backend.params, backend.geometry)
         wheel_box = float(np.max(backend.params.get("wheel_speed_max")))
         assert guard.drive_limits[0] == pytest.approx(min(wheel_box, profile.base_speed / radius))
+    older = {k: v for k, v in header["robot"].items() if not k.startswith("load_")}
+    path.write_bytes(_rewrite_header(data, robot=older))
+    with pytest.raises(jaxwbc.ArtifactError, match=r"lacks \['load_com_tool', 'load_inertia"):
+        ArtifactBackend(path)

@@ -17,9 +17,9 @@ from jaxwbc.sweep import tune as tune_lib
 from jaxwbc.sweep.spec import SweepSpec
 from jaxwbc.sweep.tune import TuneSpec
 
-SWEEPS = Path(__file__).resolve().parents[1] / "sweeps"
+ROOT = Path(__file__).resolve().parents[1]
 KINDS = (SweepSpec, TuneSpec, EvaluationSpec)
-CHECKED_IN = sorted(SWEEPS.glob("*.toml"))
+CHECKED_IN = sorted([*ROOT.glob("sweeps/*.toml"), *ROOT.glob("evaluations/*.toml")])
 
 
 def _kind_of_file(path: Path) -> type[SpecFile]:
@@ -46,6 +46,7 @@ def test_the_default_tuning_searches_every_tuned_coordinate():
     """The default tuning's method is a baseline searching the start box: a default
     built from the dataclass's fields alone had an empty box (no coordinate to search)."""
     spec = TuneSpec.load(None)
+    assert TuneSpec() == spec  # the dataclass's own defaults are the default spec's
     low, high = tune_lib.start_box(spec)
     assert spec.method in ("cmaes", "halton", "random") and len(spec.tune) == 4
     assert low.shape == high.shape == (len(spec.tune),)

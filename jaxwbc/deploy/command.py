@@ -144,13 +144,13 @@ def run_command(args: argparse.Namespace) -> int:
         args.log = time.strftime("run-%Y%m%d-%H%M%S.mcap")
     if Path(args.log).exists():  # checked now, not after the robot is up
         raise FileError(args.log, "the log exists already: choose another path")
-    geometry = Robot.mir100_ur10e()
     if args.artifact:
         backend = backend_lib.ArtifactBackend(args.artifact)
         if backend.tunable:  # the profile's box as the parameters it takes
-            backend.set_params(profile.params(backend.params, geometry))
+            backend.set_params(profile.params(backend.params, backend.geometry))
     else:
         params = params_file.read(args.params) if args.params else Params.default()
+        geometry = Robot.mir100_ur10e()
         backend = backend_lib.LiveBackend(profile.params(params, geometry), geometry)
     robot = _robot(args, injected)
     loop = RealTimeLoop(robot, backend, rate=args.rate, watchdog=watchdog, profile=profile,

@@ -1,8 +1,9 @@
 """Sweep specifications: which `Params` fields vary, how, over which scenario.
 
-A spec is data (TOML), validated eagerly: an unknown key, an unknown or non-scalar
-`Params` field, an empty range or a setting that `Params.validate` rejects raises
-`jaxwbc.ConfigError` naming it, before anything is compiled.
+A spec is data (TOML, read by `SweepSpec.load`; `jaxwbc.spec_file`), validated eagerly:
+an unknown key, an unknown or non-scalar `Params` field, an empty range or a setting
+that `Params.validate` rejects raises `jaxwbc.ConfigError` naming it, before anything is
+compiled. Without a file, the sweep is `DEFAULT_SPEC`. Every key:
 
     scenario = "corridor"       # built-in name or path of a scenario TOML file
     plant = "kinematic"         # or "mjx"

@@ -30,7 +30,7 @@ above `divergence` times its first one is restarted from its best point (after
 `restarts` restarts it is dropped and held there), and every start's loss at its start
 and its end on the same selection draws is reported, with the starts that ended above.
 
-Spec (TOML), every key optional but `tune`:
+Spec (TOML, read by `TuneSpec.load`; no file: `DEFAULT_SPEC`), every key optional:
 
     scenario = "straight"      # built-in name or scenario file
     plant = "kinematic"        # "mjx", or a list: ["kinematic", "mjx"] runs every draw
@@ -197,10 +197,13 @@ class TuneSpec(SpecFile):
     randomisations: int = 4
     held_out: int = 8
     seed: int = 0
-    weights: tuple[tuple[str, float], ...] = tuple(_WEIGHTS.items())
+    weights: tuple[tuple[str, float], ...] = tuple(sorted(_WEIGHTS.items()))
     loss: tuple[tuple[str, float], ...] = ()  # extra terms: (Metrics field, weight)
     population: int = 1  # starts descended at once (1: from the defaults)
-    start: tuple[tuple[str, float, float], ...] = ()  # (coordinate, low, high) of the starts
+    # (coordinate, low, high) of the starts and of the baselines' search, one per `tune`
+    start: tuple[tuple[str, float, float], ...] = tuple(
+        (name, *START_RANGES[name]) for name in ("alpha_a", "alpha_d", "beta", "eta")
+    )
     evaluation_draws: int = 0  # held-out draws of the final paired evaluation (0: none)
     clip_norm: float = 1.0  # the gradient's global norm is clipped to this (in z)
     schedule: str = "cosine"  # the learning rate: "cosine" (to a tenth) or "constant"
