@@ -92,7 +92,7 @@ def test_reparameterisation_round_trips_and_keeps_every_setting_valid():
     z = tune_lib.to_unconstrained(spec, base)
     back = tune_lib.from_unconstrained(spec, jnp.asarray(z), base)
     for field in ("alpha_a", "beta", "smoothing", "mass_min", "damping_max", "qdot_weight",
-                  "inner_radius", "outer_radius", "gain_safety"):  # fmt: skip
+                  "inner_radius", "outer_radius", "gain_safety", "load_mass_floor"):  # fmt: skip
         np.testing.assert_allclose(back.get(field), base.get(field), rtol=1e-12, err_msg=field)
     for z in np.random.default_rng(0).normal(scale=8.0, size=(50, len(spec.tune))):
         params = tune_lib.from_unconstrained(spec, jnp.asarray(z), base)

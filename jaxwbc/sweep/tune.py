@@ -20,9 +20,10 @@ through the QP's implicit gradient, rematerialised per control step (`jax.checkp
 so memory stays bounded for 20-30 s rollouts. (`qp_faults` is a count: its gradient is
 zero; it only shows in the value.)
 
-The tuned coordinates (`COORDINATES`, at most 17): the four adaptation gains and the
-law's lag, the clamps of M and D as multiples of M_f and D_f, R1 and R2, the four barrier
-gains and the wheel and joint blocks of the cost weights W. Every optimiser step stays
+The tuned coordinates (`COORDINATES`, at most 18): the four adaptation gains and the
+law's lag, the clamps of M and D as multiples of M_f and D_f, the linear mass floor as a
+share of the held load's mass, R1 and R2, the four barrier gains and the wheel and joint
+blocks of the cost weights W. Every optimiser step stays
 valid by construction (`Coordinate`: sigmoid, softplus, 1 + softplus, R2 = R1 +
 softplus). The descent is safeguarded: the gradient's global norm is clipped, the
 learning rate follows a cosine schedule to a tenth, a start whose loss is non-finite or
@@ -161,6 +162,7 @@ COORDINATES = {
     "mass_max": Coordinate("mass_max", 1.5, 6.0, "above_one", _M_F, unit="x M_f"),
     "damping_min": Coordinate("damping_min", 0.1, 0.9, "unit", _D_F, unit="x D_f"),
     "damping_max": Coordinate("damping_max", 1.5, 8.0, "above_one", _D_F, unit="x D_f"),
+    "load_mass_floor": Coordinate("load_mass_floor", 0.3, 1.2, unit="x load mass"),
     "inner_radius": Coordinate("inner_radius", 0.3, 0.45, unit="m"),
     "outer_radius": Coordinate("outer_radius", 0.9, 1.2, "outer_radius", unit="m"),
     "gain_safety": Coordinate("gain_safety", 0.5, 5.0, unit="1/s"),
