@@ -1,7 +1,8 @@
 """The one mechanism behind the sweep, tuning and evaluation specs.
 
 A spec is a frozen dataclass that subclasses `SpecFile`. It is read from TOML (`load`,
-`loads`) and validated eagerly by its `from_dict`, which raises a one-line `ConfigError`
+`loads`; a file of another kind is named by `tables.require_kind`) and validated eagerly
+by its `from_dict`, which raises a one-line `ConfigError`
 naming the key (through `tables.Table`). Without a file, `load(None)` reads the class's
 built-in `DEFAULT` text, so the default run goes through the same validation as a user's
 file. A spec is compared and recorded by its canonical JSON text (`to_json`: what
@@ -18,12 +19,17 @@ import typing
 from pathlib import Path
 from typing import ClassVar
 
-from jaxwbc import files
+from jaxwbc import files, tables
 
 
 class SpecFile:
-    KIND: ClassVar[str]  # the noun of its errors and of `tables.SPEC_KINDS`: "sweep spec"
+    KEY: ClassVar[str]  # the key only a file of this kind has (`tables.SPEC_KINDS`)
+    KIND: ClassVar[str]  # the noun of its errors, from `tables.SPEC_KINDS`: "sweep spec"
     DEFAULT: ClassVar[str]  # the TOML text of the built-in default spec
+
+    def __init_subclass__(cls, **kwargs):
+        super().__init_subclass__(**kwargs)
+        cls.KIND = tables.SPEC_KINDS[cls.KEY][0]
 
     @classmethod
     def from_dict(cls, data: dict, source: str):
@@ -33,7 +39,9 @@ class SpecFile:
     @classmethod
     def loads(cls, text: str, source: str | None = None):
         source = cls.KIND if source is None else source
-        return cls.from_dict(files.parse_toml(text, source), source)
+        data = files.parse_toml(text, source)
+        tables.require_kind(data, cls.KEY, source)
+        return cls.from_dict(data, source)
 
     @classmethod
     def load(cls, path: str | Path | None):

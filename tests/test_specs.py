@@ -24,7 +24,7 @@ CHECKED_IN = sorted([*ROOT.glob("sweeps/*.toml"), *ROOT.glob("evaluations/*.toml
 
 def _kind_of_file(path: Path) -> type[SpecFile]:
     key = tables.kind_of(files.read_toml(path))
-    return {"vary": SweepSpec, "tune": TuneSpec, "scenarios": EvaluationSpec}[key]
+    return next(kind for kind in KINDS if kind.KEY == key)
 
 
 @pytest.mark.parametrize("kind", KINDS, ids=lambda k: k.__name__)

@@ -8,7 +8,6 @@ first step of a run and the first step after a watchdog reset.
 
 from __future__ import annotations
 
-import dataclasses
 import hashlib
 from pathlib import Path
 from typing import Protocol
@@ -21,7 +20,6 @@ from jaxwbc.control import controller as ctl
 from jaxwbc.control.live import Controller
 from jaxwbc.control.robot import Robot
 from jaxwbc.deploy.interface import RobotCommand
-from jaxwbc.errors import ArtifactError
 from jaxwbc.export.loader import load
 
 
@@ -51,19 +49,6 @@ def observation(reading, time: float) -> ctl.Observation:
     )  # fmt: skip
 
 
-def exported_geometry(header: dict, path: str) -> Robot:
-    """The geometry an artifact was exported for (its header's): the speed box and the
-    speed guard of a run must use the robot the step's kinematics were compiled with."""
-    fields = {field.name for field in dataclasses.fields(Robot)}
-    robot = header.get("robot", {})
-    if set(robot) != fields:
-        raise ArtifactError(
-            f"{path}: the header's robot geometry lacks {sorted(fields - set(robot))} and has "
-            f"unknown {sorted(set(robot) - fields)}: re-export it with this jaxwbc"
-        )
-    return Robot(**{name: np.asarray(value) for name, value in robot.items()}).validate()
-
-
 class ArtifactBackend:
     """An exported controller (`jaxwbc export`), with `params` if it is tunable."""
 
@@ -76,7 +61,7 @@ class ArtifactBackend:
         # a baked artifact's own gains (its speed box, for the guard), else those given
         header_params = params_file.from_json(self.loaded.header["params"])
         self.params = header_params if params is None else params
-        self.geometry = exported_geometry(self.loaded.header, self.path)
+        self.geometry = self.loaded.geometry
         # committed to the device from the start: an uncommitted state on the first call and
         # the committed output after it would be two jit cache entries (a second compile)
         self._state = jax.device_put(self.loaded.zero_state(), jax.devices()[0])

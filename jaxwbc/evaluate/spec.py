@@ -71,7 +71,7 @@ class EvaluatedScenario:
 
 @dataclasses.dataclass(frozen=True)
 class EvaluationSpec(SpecFile):
-    KIND = "evaluation spec"
+    KEY = "scenarios"
     DEFAULT = DEFAULT_SPEC
 
     scenarios: tuple[EvaluatedScenario, ...]
@@ -84,7 +84,6 @@ class EvaluationSpec(SpecFile):
 
     @classmethod
     def from_dict(cls, data: dict, source: str = "evaluation spec") -> EvaluationSpec:
-        tables.require_kind(data, "scenarios", source)
         top = tables.Table(data, allowed=_TOP_KEYS)
         raw = top.get("scenarios", [])
         if not isinstance(raw, list) or not raw:

@@ -2,6 +2,7 @@
 
 from __future__ import annotations
 
+import dataclasses
 import datetime
 import functools
 import re
@@ -14,6 +15,7 @@ import numpy as np
 
 from jaxwbc import files
 from jaxwbc.control import controller as ctl
+from jaxwbc.control.robot import Robot
 from jaxwbc.errors import ArtifactError, ConfigError
 from jaxwbc.export.artifact import read_header
 from jaxwbc.export.packing import flatten, pack, slots, unpack
@@ -22,8 +24,9 @@ from jaxwbc.export.packing import flatten, pack, slots, unpack
 class LoadedController:
     """A deserialised artifact: `state, output = loaded(input, state[, params])`."""
 
-    def __init__(self, header: dict, exported):
+    def __init__(self, header: dict, exported, geometry: Robot):
         self.header = header
+        self.geometry = geometry  # the robot it was exported for
         self.dtype = np.dtype(header["dtype"])
         self.layouts = header["vectors"]
         self._exported = exported
@@ -171,4 +174,17 @@ def load(path: str | Path, *, check_versions: bool = True) -> LoadedController:
         for problem in compatibility(header, exported.calling_convention_version):
             warnings.warn(f"{path}: {problem}; it may fail or differ", CompatibilityWarning,
                           stacklevel=2)  # fmt: skip
-    return LoadedController(header, exported)
+    return LoadedController(header, exported, _geometry(header, path))
+
+
+def _geometry(header: dict, path) -> Robot:
+    """The robot the artifact was exported for, from its header: a run's speed box and
+    speed guard must use the geometry the step's kinematics were compiled with."""
+    fields = {field.name for field in dataclasses.fields(Robot)}
+    robot = header.get("robot", {})
+    if set(robot) != fields:
+        raise ArtifactError(
+            f"{path}: the header's robot geometry lacks {sorted(fields - set(robot))} and has "
+            f"unknown {sorted(set(robot) - fields)}: re-export it with this jaxwbc"
+        )
+    return Robot(**{name: np.asarray(value) for name, value in robot.items()}).validate()

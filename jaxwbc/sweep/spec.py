@@ -99,7 +99,7 @@ class Axis:
 
 @dataclasses.dataclass(frozen=True)
 class SweepSpec(SpecFile):
-    KIND = "sweep spec"
+    KEY = "vary"
     DEFAULT = DEFAULT_SPEC
 
     scenario: str
@@ -147,7 +147,6 @@ def latin_hypercube(n: int, d: int, seed: int) -> np.ndarray:
 
 def _from_dict(data: dict, source: str) -> SweepSpec:
     """Validate a parsed spec; every error names its key."""
-    tables.require_kind(data, "vary", source)
     top = tables.Table(data, allowed=_TOP_KEYS)
     plant = top.choice("plant", DEFAULT_PLANT, PLANTS)
     design = top.choice("design", "halton", DESIGNS)

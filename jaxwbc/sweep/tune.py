@@ -176,6 +176,7 @@ TUNABLE = tuple(COORDINATES)
 START_RANGES = {name: (c.low, c.high) for name, c in COORDINATES.items()}
 
 
+_DEFAULT_TUNE = ("alpha_a", "alpha_d", "beta", "eta")
 DEFAULT_SPEC = """
 # The default tuning: the four adaptation gains on a straight walk; every other key takes
 # its default (the module docstring).
@@ -185,14 +186,14 @@ tune = ["alpha_a", "alpha_d", "beta", "eta"]
 
 @dataclasses.dataclass(frozen=True)
 class TuneSpec(SpecFile):
-    KIND = "tuning spec"
+    KEY = "tune"
     DEFAULT = DEFAULT_SPEC
 
     scenario: str = "straight"
     plants: tuple[str, ...] = (DEFAULT_PLANT,)  # every draw runs on each
     duration: float | None = 6.0
     sensor_delay: float = 0.0  # s: the age of every reading (`Scenario.replace`)
-    tune: tuple[str, ...] = ("alpha_a", "alpha_d", "beta", "eta")
+    tune: tuple[str, ...] = _DEFAULT_TUNE
     steps: int = 30
     learning_rate: float = 0.05
     optimizer: str = "adam"
@@ -204,7 +205,7 @@ class TuneSpec(SpecFile):
     population: int = 1  # starts descended at once (1: from the defaults)
     # (coordinate, low, high) of the starts and of the baselines' search, one per `tune`
     start: tuple[tuple[str, float, float], ...] = tuple(
-        (name, *START_RANGES[name]) for name in ("alpha_a", "alpha_d", "beta", "eta")
+        (name, *START_RANGES[name]) for name in _DEFAULT_TUNE
     )
     evaluation_draws: int = 0  # held-out draws of the final paired evaluation (0: none)
     clip_norm: float = 1.0  # the gradient's global norm is clipped to this (in z)
@@ -222,7 +223,6 @@ class TuneSpec(SpecFile):
 
 
 def _from_dict(data: dict, source: str) -> TuneSpec:
-    tables.require_kind(data, "tune", source)
     top = tables.Table(data, allowed=_KEYS)
     raw = top.get("tune", list(TuneSpec.tune))
     if not isinstance(raw, list) or not raw or len(set(map(str, raw))) != len(raw):
