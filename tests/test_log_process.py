@@ -147,3 +147,48 @@ def test_a_dead_writer_never_blocks_the_loop_and_close_says_it_failed(tmp_path):
     assert log.dropped >= 20_000
     with pytest.raises(mcap_log.FileError, match="writer failed"):
         log.close()
+
+
+def test_a_known_shape_fills_the_row_flatten_would_and_any_other_shape_is_refused():
+    """`_Template.fill` (the loop's fast path) against `flatten` (the reference): the same
+    numbers for every message of the shape it was made from; for a message with another
+    key, key order, type, dtype, shape or constant it writes nothing usable and says so."""
+    messages = [m for topic, _, m in _messages(60) if topic != "/jaxwbc/event"]
+    filled = 0
+    for message in messages:
+        leaves, values = log_process.flatten(message)
+        reference = np.concatenate([np.atleast_1d(np.asarray(v, np.float64)) for v in values])
+        if reference.size > log_process.ROW:
+            continue
+        template = log_process._Template(0, message)
+        for other in messages:  # a template fills exactly the messages of its own layout
+            row = np.full(log_process.ROW, np.nan)
+            same = log_process.flatten(other)[0] == leaves
+            if template.fill(other, row):
+                expected = np.concatenate([np.atleast_1d(np.asarray(v, np.float64))
+                                           for v in log_process.flatten(other)[1]])  # fmt: skip
+                np.testing.assert_array_equal(row[: expected.size], expected)
+                filled += 1
+            elif same:  # the same layout refused: a leaf of another Python type
+                pairs = zip(_leaves(other), _leaves(message), strict=True)
+                assert any(type(a) is not type(b) for a, b in pairs)
+    assert filled > len(messages)  # templates were shared between messages
+    base = {"step": 3, "mode": "running", "wrench": np.arange(6.0), "ages": {"wrench": 0.1}}
+    template = log_process._Template(0, base)
+    assert template.fill(dict(base), np.zeros(log_process.ROW))
+    for other in (
+        base | {"extra": 1.0},
+        {k: base[k] for k in ("mode", "step", "wrench", "ages")},  # another key order
+        base | {"step": 3.0},
+        base | {"wrench": np.arange(6.0, dtype=np.float32)},
+        base | {"wrench": np.arange(7.0)},
+        base | {"mode": "latched"},
+        base | {"ages": {"wrench": 0.1, "joints": 0.2}},
+        base | {"step": 2**60},
+    ):
+        assert not template.fill(other, np.zeros(log_process.ROW)), other
+
+
+def _leaves(message: dict) -> list:
+    return [v for value in message.values()
+            for v in (_leaves(value) if isinstance(value, dict) else [value])]  # fmt: skip

@@ -9,8 +9,10 @@ through a ring of fixed-size rows in shared memory:
 - the loop's `write` flattens the message into the next free row (its numbers as
   float64, with the row's `Layout`: the message's keys, each leaf's type, shape and
   dtype, and its strings, which are part of the layout, not of the row) and publishes
-  the row by advancing the ring's head; a layout seen for the first time, an event (a
-  message with free text) and a message too large for a row go over a pipe, in order;
+  the row by advancing the ring's head; a message of a shape its topic had before is
+  copied into the row by that shape's `_Template`, without flattening it again; a
+  layout seen for the first time, an event (a message with free text) and a message
+  too large for a row go over a pipe, in order;
 - the child (at `nice` `NICENESS`, so that on a shared core the loop goes first) drains
   the rows every `POLL` s, rebuilds each message exactly (float64
   holds every float32, int and bool of a message bit for bit, so a replay compares the
@@ -44,6 +46,7 @@ from jaxwbc.mcap_log import McapLog
 POLL = 0.005  # s: the writer's sleep between drains of the ring
 ROW = 256  # float64 values in a ring row (a cycle's largest message has ~80)
 CAPACITY = 8192  # rows: 4 s of messages at 500 Hz with four a cycle
+TEMPLATES = 4  # message shapes remembered per topic (the loop writes one or two)
 NICENESS = 15  # the writer's `nice`: on a shared core it yields to the loop
 _HEAD, _TAIL = 0, 1  # the ring's counters (int64): rows published, rows consumed
 _FREE_TEXT = {"/jaxwbc/event"}  # topics sent whole over the pipe
@@ -90,26 +93,100 @@ def _walk(node: dict, path: tuple, leaves: list, values: list) -> None:
         where = (*path, key)
         if isinstance(value, dict):
             _walk(value, where, leaves, values)
-        elif isinstance(value, bool | np.bool_):
-            leaves.append((where, "b", (), None, None))
-            values.append(float(value))
-        elif isinstance(value, int | np.integer):
-            if abs(value) > 2**53:  # float64 holds it exactly below this
-                raise ValueError(f"{'.'.join(where)}: {value} too large for the log's ring")
-            leaves.append((where, "i", (), None, None))
-            values.append(float(value))
-        elif isinstance(value, float | np.floating):
-            leaves.append((where, "f", (), None, None))
-            values.append(float(value))
-        elif isinstance(value, np.ndarray):
-            leaves.append((where, "a", value.shape, value.dtype.str, None))
-            values.append(value.reshape(-1))
-        elif value is None or isinstance(value, str):
-            leaves.append((where, "c", (), None, value))
-        else:
-            array = np.asarray(value)  # lists and tuples of numbers
-            leaves.append((where, "a", array.shape, array.dtype.str, None))
-            values.append(array.reshape(-1))
+            continue
+        kind, shape, dtype, constant, flat = _leaf(where, value)
+        leaves.append((where, kind, shape, dtype, constant))
+        if kind != "c":
+            values.append(flat)
+
+
+def _leaf(where: tuple, value):
+    """(kind, shape, dtype, constant, its numbers) of one leaf of a message."""
+    if isinstance(value, bool | np.bool_):
+        return "b", (), None, None, float(value)
+    if isinstance(value, int | np.integer):
+        if abs(value) > 2**53:  # float64 holds it exactly below this
+            raise ValueError(f"{'.'.join(where)}: {value} too large for the log's ring")
+        return "i", (), None, None, float(value)
+    if isinstance(value, float | np.floating):
+        return "f", (), None, None, float(value)
+    if isinstance(value, np.ndarray):
+        return "a", value.shape, value.dtype.str, None, value.reshape(-1)
+    if value is None or isinstance(value, str):
+        return "c", (), None, value, None
+    array = np.asarray(value)  # lists and tuples of numbers
+    return "a", array.shape, array.dtype.str, None, array.reshape(-1)
+
+
+class _Template:
+    """A layout's message shape, to fill a row from a message without `flatten`: the
+    loop writes the same few shapes every cycle, and walking a message to find its
+    layout cost ~130 us of the loop's thread a cycle (four messages, ~70 leaves).
+    `fill` checks, per dict, that the keys are the layout's in its order, and per leaf
+    that its type (and an array's shape and dtype, a constant's value) is the one the
+    layout was made from; it writes exactly the numbers `flatten` gives, and returns
+    False, having published nothing, for a message of any other shape."""
+
+    def __init__(self, layout: int, message: dict):
+        self.layout = layout
+        self.tree = self._build(message)
+
+    @classmethod
+    def _build(cls, node: dict) -> tuple:
+        entries = []
+        for key, value in node.items():
+            if isinstance(value, dict):
+                entries.append((key, dict, cls._build(value)))
+            else:
+                kind, shape, dtype, constant, flat = _leaf((key,), value)
+                size = 0 if kind == "c" else (1 if kind != "a" else flat.size)
+                dtype = None if dtype is None else np.dtype(dtype)  # compared by identity first
+                entries.append((key, type(value), (kind, shape, dtype, constant, size)))
+        return tuple(node), tuple(entries)
+
+    def fill(self, message: dict, row: np.ndarray) -> bool:
+        return self._fill(self.tree, message, row, 0) >= 0
+
+    @classmethod
+    def _fill(cls, tree: tuple, node: dict, row: np.ndarray, at: int) -> int:
+        """The next free index of `row` after `node`'s numbers; -1 if `node` has
+        another shape."""
+        keys, entries = tree
+        if tuple(node) != keys:
+            return -1
+        for key, kind_type, entry in entries:
+            value = node[key]
+            if type(value) is not kind_type:
+                return -1
+            if kind_type is dict:
+                at = cls._fill(entry, value, row, at)
+                if at < 0:
+                    return -1
+                continue
+            kind, shape, dtype, constant, size = entry
+            if kind == "a":
+                if kind_type is not np.ndarray:  # a list or a tuple of numbers
+                    value = np.asarray(value)
+                if value.shape != shape or value.dtype != dtype:
+                    return -1
+                if len(shape) == 1:
+                    row[at : at + size] = value
+                elif shape:
+                    row[at : at + size] = value.reshape(-1)
+                else:  # a 0-d array (the step's scalar outputs): one number
+                    row[at] = value
+            elif kind == "c":
+                if value != constant:
+                    return -1
+                continue
+            elif kind == "i":
+                if abs(value) > 2**53:
+                    return -1
+                row[at] = value
+            else:
+                row[at] = value
+            at += size
+        return at
 
 
 class LogProcess:
@@ -130,6 +207,7 @@ class LogProcess:
         self._rows = np.ndarray((capacity, ROW), np.float64, buffer, offset=counters + header)
         self._counters[:] = 0
         self._layouts: dict[tuple, int] = {}
+        self._templates: dict[str, list[_Template]] = {}  # per topic, the latest first
         self._sizes: list[int] = []  # values of each layout's row
         context = multiprocessing.get_context("spawn")
         self._pipe, child_end = context.Pipe()
@@ -153,6 +231,15 @@ class LogProcess:
         if topic in _FREE_TEXT:
             self._send(("message", topic, log_time_ns, message))
             return
+        head = int(self._counters[_HEAD])
+        full = head - int(self._counters[_TAIL]) >= self.capacity
+        slot = head % self.capacity
+        row = self._rows[slot]
+        templates = self._templates.setdefault(topic, [])
+        for template in () if full else templates:  # this topic's shapes, the latest first
+            if template.fill(message, row):
+                self._publish(head, slot, template.layout, log_time_ns)
+                return
         leaves, values = flatten(message)
         key = (topic, leaves)
         layout = self._layouts.get(key)
@@ -163,12 +250,11 @@ class LogProcess:
         if self._sizes[layout] > ROW:  # too large for a row: sent whole
             self._send(("message", topic, log_time_ns, message))
             return
-        head = int(self._counters[_HEAD])
-        if head - int(self._counters[_TAIL]) >= self.capacity:
+        if full:
             self.dropped += 1
             return
-        slot = head % self.capacity
-        row = self._rows[slot]
+        templates.insert(0, _Template(layout, message))
+        del templates[TEMPLATES:]
         at = 0
         for value in values:
             if isinstance(value, float):
@@ -177,6 +263,9 @@ class LogProcess:
             else:
                 row[at : at + len(value)] = value
                 at += len(value)
+        self._publish(head, slot, layout, log_time_ns)
+
+    def _publish(self, head: int, slot: int, layout: int, log_time_ns: int) -> None:
         self._header[slot] = (layout, log_time_ns)
         self._counters[_HEAD] = head + 1  # published: the row is complete
 
