@@ -17,10 +17,14 @@ from jaxwbc import ConfigError
 from jaxwbc.sweep import tune as tune_lib
 from jaxwbc.sweep import tune_run
 
+# One small gradient population shared by the tests of the tuning (one compile of its
+# update and of its held-out loss per process, since `_compiled` caches by spec).
 SPEC = tune_lib.TuneSpec.from_dict(
-    {"scenario": "straight", "duration": 1.2, "steps": 4, "randomisations": 2,
-     "held_out": 2, "learning_rate": 0.2, "seed": 1, "method": "gradient"}
+    {"scenario": "straight", "duration": 0.6, "steps": 3, "randomisations": 2,
+     "population": 3, "seed": 2, "selection_draws": 2, "held_out": 3, "method": "gradient",
+     "tune": ["alpha_a", "alpha_d", "beta", "eta"], "loss": {"effort_impulse": 0.1}}
 )  # fmt: skip
+
 GAINS = ("alpha_a", "alpha_d", "beta", "eta")
 SHORT_CARRY = """
 name = "short"
@@ -303,17 +307,10 @@ def test_the_evaluation_loss_gradient_matches_central_differences():
     assert_gradient_matches_central_differences(loss_of_gains, gains)
 
 
-POPULATION = tune_lib.TuneSpec.from_dict(
-    {"scenario": "straight", "duration": 0.6, "steps": 3, "randomisations": 2,
-     "population": 3, "seed": 2, "selection_draws": 2, "held_out": 3, "method": "gradient",
-     "tune": ["alpha_a", "alpha_d", "beta", "eta"], "loss": {"effort_impulse": 0.1}}
-)  # fmt: skip
-
-
 def test_a_population_descends_each_start_on_its_own():
     from jaxwbc import Params
 
-    spec = POPULATION
+    spec = SPEC
     base = Params.default()
     starts = tune_lib.population_starts(spec, base)
     assert starts.shape == (3, 4) and len({tuple(s) for s in starts.tolist()}) == 3
@@ -352,42 +349,47 @@ from jaxwbc.sweep import tune as tune_lib
 spec = tune_lib.TuneSpec.from_dict(json.loads(sys.argv[1]))
 out = {}
 for way, devices in (("split", None), ("one", tuple(jax.devices()[:1]))):
-    _, base, update, optimizer, _ = tune_lib._compiled(spec, devices)
+    _, base, _, _, forward = tune_lib._compiled(spec, devices)
     z = jnp.asarray(tune_lib.population_starts(spec, base))
-    state = jax.vmap(optimizer.init)(z)
-    for step in range(2):  # the first step's results fed back, as a tuning does
-        z, state, values = update(z, state, tune_lib._keys(spec, 0, step, 2))
-    out[way] = {"z": np.asarray(z).tolist(), "values": np.asarray(values).tolist(),
-                "devices": len(z.sharding.device_set), "compiles": update._cache_size()}
+    robust, losses = [], []
+    for generation in range(2):  # two batches on fresh draws, as a search runs them
+        values = forward(z + generation, tune_lib._keys(spec, 0, generation, 2))
+        robust.append(np.asarray(values[0]).tolist())
+        losses.append(np.asarray(values[1]).tolist())
+    out[way] = {"robust": robust, "losses": losses, "devices": len(values[0].sharding.device_set),
+                "compiles": forward._cache_size()}
 print(json.dumps(out))
 """
 
 
-def test_the_starts_split_over_two_devices_take_the_steps_they_take_on_one():
-    """`jaxwbc tune` splits the population over one XLA device per core (one device runs
-    on about one core): each device descends its share, compiled once, and every
-    start's steps are the ones it takes on a single device (to rounding: XLA vectorises
-    a batch of one start per device differently from a batch of two, 1 ulp measured)."""
+def test_the_settings_split_over_two_devices_get_the_losses_they_get_on_one():
+    """`jaxwbc tune` splits each batch of settings over one XLA device per core (one
+    device runs on about one core): with its default method (CMA-ES) every generation
+    is one such batch. Each device evaluates its share, compiled once, and every
+    setting's losses are the ones it gets on a single device (to rounding: XLA
+    vectorises a batch of one setting per device differently from a batch of two). The
+    gradient population's update is split by the same `split_over`."""
     import json
     import subprocess
     import sys
 
-    spec = {"scenario": "straight", "duration": 0.4, "randomisations": 2, "population": 2,
-            "tune": list(GAINS), "seed": 3}  # fmt: skip
+    spec = {"scenario": "straight", "duration": 1.2, "randomisations": 2, "population": 2,
+            "tune": list(GAINS), "seed": 3, "method": "cmaes"}  # fmt: skip
     result = subprocess.run([sys.executable, "-c", _SPLIT_CHILD, json.dumps(spec)],
                             capture_output=True, text=True, timeout=600)  # fmt: skip
     assert result.returncode == 0, result.stderr[-2000:]
     out = json.loads(result.stdout.strip().splitlines()[-1])
     assert (out["split"]["devices"], out["one"]["devices"]) == (2, 1)
     assert out["split"]["compiles"] == out["one"]["compiles"] == 1
-    np.testing.assert_allclose(out["split"]["values"], out["one"]["values"], rtol=1e-12)
-    np.testing.assert_allclose(out["split"]["z"], out["one"]["z"], rtol=1e-12, atol=1e-15)
-    assert out["split"]["z"][0] != out["split"]["z"][1]  # two starts, two steps
+    np.testing.assert_allclose(out["split"]["robust"], out["one"]["robust"], rtol=1e-12)
+    np.testing.assert_allclose(out["split"]["losses"], out["one"]["losses"], rtol=1e-12)
+    robust = np.asarray(out["split"]["robust"])
+    assert robust[0, 0] != robust[0, 1] and (robust[0] != robust[1]).all()  # two settings
 
 
 @pytest.fixture(scope="module")
 def swept(tmp_path_factory):
-    """A finished sweep of SPEC's runs (the straight carry for 1.2 s), 8 settings."""
+    """A finished sweep of SPEC's runs (the straight carry for its duration), 8 settings."""
     from jaxwbc import testing
     from jaxwbc.sweep import run as run_lib
     from jaxwbc.sweep import spec as spec_lib
@@ -446,7 +448,7 @@ def test_the_best_sweep_setting_is_the_one_of_least_tuning_loss(swept):
 
 @pytest.mark.parametrize(
     ("change", "theirs", "ours"),
-    [({"duration": 2.0}, "for 1.2 s", "for 2 s"),
+    [({"duration": 2.0}, f"for {SPEC.duration:g} s", "for 2 s"),
      ({"scenario": "shuttle"}, "'straight'", "'shuttle'"),
      ({"plant": "mjx"}, "kinematic plant", "mjx plant"),
      ({"sensor_delay": 0.004}, "kinematic plant", "kinematic plant with readings 4 ms old")],
@@ -515,7 +517,7 @@ def test_a_tuning_with_baselines_spends_equal_compute_and_reports_restarts(tmp_p
     """One population tuning with its baselines: a start made to fail at step 1 is
     restarted and reported; each baseline's compute is the population's to within one
     batch; the table's held-out losses are those of the picks recomputed on their own."""
-    spec = POPULATION
+    spec = SPEC
     loss_fn, base, update, optimizer, forward = tune_lib._compiled(spec)
     calls = []
 
