@@ -178,7 +178,7 @@ def test_a_loss_over_two_plants_is_the_robust_loss_of_both_plants_runs(monkeypat
             "plant": ["kinematic", "mjx"],
         }
     )
-    assert isinstance(tune_lib._scenario_and_plants(both)[1][1], StrongSensor)  # not MJX
+    assert isinstance(tune_lib._simulations(both)[1][1], StrongSensor)  # not MJX
     keys = tune_lib._keys(both, tune_lib.TRAIN, 0, both.randomisations)
     params = Params.default().replace(alpha_a=7.0)
     value, (losses, metrics) = jax.jit(tune_lib.make_loss(both)[1])(params, keys)
@@ -234,7 +234,9 @@ def test_full_space_gradient_matches_central_differences():
      ({"weights": {"comfort": 1.0}}, "weights.comfort"), ({"optimizer": "lbfgs"}, "optimizer"),
      ({"learning_rate": -1.0}, "learning_rate"), ({"colour": 1}, "colour"),
      ({"plant": "pybullet"}, "plant"), ({"plant": []}, "plant"),
-     ({"plant": ["mjx", "mjx"]}, "plant")],
+     ({"plant": ["mjx", "mjx"]}, "plant"), ({"sensor_delay": -0.002}, "sensor_delay"),
+     ({"sensor_delay": []}, "sensor_delay"), ({"sensor_delay": [0.0, 0.0]}, "sensor_delay"),
+     ({"sensor_delay": "4 ms"}, "sensor_delay")],
 )  # fmt: skip
 def test_bad_tuning_specs_name_the_key(data, key):
     with pytest.raises(ConfigError, match=key):
@@ -451,7 +453,8 @@ def test_the_best_sweep_setting_is_the_one_of_least_tuning_loss(swept):
     [({"duration": 2.0}, f"for {SPEC.duration:g} s", "for 2 s"),
      ({"scenario": "shuttle"}, "'straight'", "'shuttle'"),
      ({"plant": "mjx"}, "kinematic plant", "mjx plant"),
-     ({"sensor_delay": 0.004}, "kinematic plant", "kinematic plant with readings 4 ms old")],
+     ({"sensor_delay": 0.004}, "kinematic plant", "kinematic plant with readings 4 ms old"),
+     ({"sensor_delay": [0.0, 0.004]}, "kinematic plant", "with readings 0 and 4 ms old")],
 )  # fmt: skip
 def test_a_sweep_of_other_runs_is_refused_naming_both(swept, change, theirs, ours):
     spec = tune_lib.TuneSpec.from_dict({"scenario": "straight", "duration": SPEC.duration} | change)
@@ -464,13 +467,24 @@ def test_a_sweep_of_other_runs_is_refused_naming_both(swept, change, theirs, our
 
 def test_a_tuning_with_late_readings_simulates_them_and_names_a_bad_delay():
     """`sensor_delay` reaches the tuning's and its evaluation's scenario as whole control
-    periods; a delay that is not one is refused, naming the key."""
+    periods; with a list every draw runs at each delay on each plant (plant-major, the
+    order the loss concatenates them in, and the compute counts); a delay that is not
+    a whole number of periods is refused, naming the key."""
     spec = tune_lib.TuneSpec.from_dict({"scenario": "straight", "sensor_delay": 0.004})
-    scenario, _ = tune_lib._scenario_and_plants(spec)
-    assert scenario.sensor_delay_steps == 2
+    ((scenario, _),) = tune_lib._simulations(spec)
+    assert scenario.sensor_delay_steps == 2 and spec.runs_per_draw == 1
+    spec = tune_lib.TuneSpec.from_dict({"scenario": "straight", "plant": ["kinematic", "mjx"],
+                                        "sensor_delay": [0.0, 0.004]})  # fmt: skip
+    from jaxwbc.sim import plants as plant_lib
+
+    runs = [(scenario.sensor_delay_steps, plant) for scenario, plant in tune_lib._simulations(spec)]
+    assert [steps for steps, _ in runs] == [0, 2, 0, 2] and spec.runs_per_draw == 4
+    assert [type(plant) for _, plant in runs] == [type(plant_lib.make_plant(name)) for name in
+                                                  ("kinematic",) * 2 + ("mjx",) * 2]  # fmt: skip
+    assert tune_lib.TuneSpec.from_json(spec.to_json()) == spec
     spec = tune_lib.TuneSpec.from_dict({"scenario": "straight", "sensor_delay": 0.003})
     with pytest.raises(ConfigError) as raised:
-        tune_lib._scenario_and_plants(spec)
+        tune_lib._simulations(spec)
     assert raised.value.field == "sensor_delay"
 
 

@@ -58,7 +58,7 @@ def search(spec: tune_lib.TuneSpec, name: str, budget: float, *, progress=True) 
 
     _, base, _, _, forward = tune_lib._compiled(spec)
     # a draw is one rollout per plant
-    duration = tune_lib._duration(spec.scenario, spec.duration) * len(spec.plants)
+    duration = tune_lib._duration(spec.scenario, spec.duration) * spec.runs_per_draw
     selection = spec.population * spec.selection_draws * duration
     settings = max(spec.population, int((budget - selection) // (spec.randomisations * duration)))
     selection_keys = tune_lib._keys(spec, tune_lib.SELECTION, 0, spec.selection_draws)
@@ -167,8 +167,9 @@ def _held_out_table(spec, methods: dict) -> dict:
             "oscillating_draws": row["oscillating_draws"],
             "gains": {n: tune_lib.coordinate_value(n, row["params"]) for n in spec.tune},
         }
-    return {"held_out_draws": spec.held_out * len(spec.plants), "plants": list(spec.plants),
-            "coordinates": list(spec.tune), "methods": table}  # fmt: skip
+    return {"held_out_draws": spec.held_out * spec.runs_per_draw, "plants": list(spec.plants),
+            "sensor_delays": list(spec.sensor_delay), "coordinates": list(spec.tune),
+            "methods": table}  # fmt: skip
 
 
 def markdown(comparison: dict) -> str:

@@ -38,7 +38,9 @@ Spec (TOML, read by `TuneSpec.load`; no file: `DEFAULT_SPEC`), every key optiona
                                # on each, and the robust loss spans all their runs
     duration = 6.0             # s: override the scenario's duration
     sensor_delay = 0.0         # s, whole control periods: every reading that old (tune
-                               # for a robot whose F/T and joint streams arrive late)
+                               # for a robot whose F/T and joint streams arrive late); a
+                               # list, [0.0, 0.004], runs every draw at each delay (on
+                               # each plant), and the robust loss spans all their runs
     tune = ["alpha_a", "alpha_d", "beta", "eta"]   # names of COORDINATES
     steps = 30
     learning_rate = 0.05       # in the unconstrained coordinates z (peak of the schedule)
@@ -192,7 +194,8 @@ class TuneSpec(SpecFile):
     scenario: str = "straight"
     plants: tuple[str, ...] = (DEFAULT_PLANT,)  # every draw runs on each
     duration: float | None = 6.0
-    sensor_delay: float = 0.0  # s: the age of every reading (`Scenario.replace`)
+    # s: the age of every reading (`Scenario.replace`); every draw runs at each
+    sensor_delay: tuple[float, ...] = (0.0,)
     tune: tuple[str, ...] = _DEFAULT_TUNE
     steps: int = 30
     learning_rate: float = 0.05
@@ -220,6 +223,11 @@ class TuneSpec(SpecFile):
     @classmethod
     def from_dict(cls, data: dict, source: str = "tuning spec") -> TuneSpec:
         return _from_dict(data, source)
+
+    @property
+    def runs_per_draw(self) -> int:
+        """Rollouts of one operator draw: one per plant and reading delay."""
+        return len(self.plants) * len(self.sensor_delay)
 
 
 def _from_dict(data: dict, source: str) -> TuneSpec:
@@ -265,7 +273,7 @@ def _from_dict(data: dict, source: str) -> TuneSpec:
         scenario=top.string("scenario", TuneSpec.scenario),
         plants=_plants(top.get("plant", DEFAULT_PLANT), PLANTS),
         duration=None if duration is None else top.number("duration", duration, gt=0),
-        sensor_delay=top.number("sensor_delay", 0.0, ge=0),
+        sensor_delay=_delays(top.get("sensor_delay", 0.0)),
         tune=tuple(raw),
         steps=top.integer("steps", TuneSpec.steps, ge=1),
         learning_rate=top.number("learning_rate", TuneSpec.learning_rate, gt=0),
@@ -286,6 +294,19 @@ def _from_dict(data: dict, source: str) -> TuneSpec:
         method=top.choice("method", TuneSpec.method, METHODS),
         budget=top.optional_number("budget", gt=0),
     )
+
+
+def _delays(value) -> tuple[float, ...]:
+    """The spec's `sensor_delay`: one number >= 0 (s) or a non-empty list of distinct ones."""
+    delays = value if isinstance(value, list) else [value]
+    if (
+        not delays
+        or any(isinstance(d, bool) or not isinstance(d, int | float) for d in delays)
+        or not all(math.isfinite(d) and d >= 0 for d in delays)
+        or len(set(delays)) != len(delays)
+    ):
+        raise ConfigError("sensor_delay", value, "a number >= 0 (s) or a list of distinct ones")
+    return tuple(float(d) for d in delays)
 
 
 def _plants(value, options: tuple[str, ...]) -> tuple[str, ...]:
@@ -459,19 +480,19 @@ def make_loss(spec: TuneSpec):
     """(loss(z, keys), loss_of_params(params, keys), the defaults): each returns
     (the robust loss over the keys' operators, (each draw's loss, their metrics))."""
 
-    scenario, plants = _scenario_and_plants(spec)
+    simulations = _simulations(spec)
     base = Params.default()
 
-    def one(params, key, plant):
+    def one(params, key, scenario, plant):
         metrics = loop.rollout(scenario, params, plant, key, checkpoint=True)[0]
         loss = loss_of_metrics(spec, metrics._asdict(), params.tank.energy_min, scenario.duration)
         return loss, metrics
 
     def loss_of_params(params, keys):
-        # the draws of every plant in one batch: plant-major, so a draw's runs are
-        # `len(keys)` apart, and the CVaR is over the worst runs of all plants
-        runs = [jax.vmap(lambda key, plant=plant: one(params, key, plant))(keys)
-                for plant in plants]  # fmt: skip
+        # the draws of every plant and delay in one batch: plant-major, then delay, so a
+        # draw's runs are `len(keys)` apart, and the CVaR is over the worst runs of all
+        runs = [jax.vmap(lambda key, s=scenario, p=plant: one(params, key, s, p))(keys)
+                for scenario, plant in simulations]  # fmt: skip
         losses, metrics = jax.tree.map(lambda *x: jax.numpy.concatenate(x), *runs)
         return robust_loss(spec, losses), (losses, metrics)
 
@@ -481,11 +502,12 @@ def make_loss(spec: TuneSpec):
     return loss, loss_of_params, base
 
 
-def _scenario_and_plants(spec: TuneSpec):
-    scenario = scenario_lib.load(
-        spec.scenario, duration=spec.duration, sensor_delay=spec.sensor_delay
-    )
-    return scenario, [make_plant(name) for name in spec.plants]
+def _simulations(spec: TuneSpec) -> list:
+    """[(scenario, plant)] that every draw runs: each plant at each reading delay,
+    plant-major."""
+    scenarios = [scenario_lib.load(spec.scenario, duration=spec.duration, sensor_delay=delay)
+                 for delay in spec.sensor_delay]  # fmt: skip
+    return [(scenario, make_plant(name)) for name in spec.plants for scenario in scenarios]
 
 
 # key streams: training draws, held-out draws, selection draws, the baselines' draws
@@ -692,7 +714,7 @@ def _compute(spec: TuneSpec, step_seconds, forward_seconds: float, seconds: floa
     """The gradient population's compute in simulated seconds: every rollout's duration,
     a gradient pass at its cost relative to a forward pass measured in this run (a step's
     wall time per rollout over the selection's), and the two selection passes."""
-    duration, plants = _duration(spec.scenario, spec.duration), len(spec.plants)
+    duration, plants = _duration(spec.scenario, spec.duration), spec.runs_per_draw
     per_gradient = (np.median(step_seconds[1:] or step_seconds or [np.nan])
                     / (spec.population * spec.randomisations * plants))  # fmt: skip
     per_forward = forward_seconds / (spec.population * spec.selection_draws * plants)
@@ -751,11 +773,12 @@ def _duration(scenario: str, duration: float | None) -> float:
 
 
 def _runs(
-    scenario: str, duration: float | None, plant: str | tuple[str, ...], sensor_delay=0.0
+    scenario: str, duration: float | None, plant: str | tuple[str, ...], sensor_delay=(0.0,)
 ) -> str:
     """What a spec simulates, in words: the scenario, its duration (s), the plant(s), the
-    readings' delay (a sweep's are present)."""
-    delay = f" with readings {1e3 * sensor_delay:g} ms old" if sensor_delay else ""
+    readings' delays (a sweep's are present)."""
+    ages = " and ".join(f"{1e3 * d:g}" for d in sensor_delay)
+    delay = f" with readings {ages} ms old" if any(sensor_delay) else ""
     return (f"scenario {scenario!r} for {_duration(scenario, duration):g} s on the "
             f"{_runs_on(plant)}{delay}")  # fmt: skip
 

@@ -51,7 +51,7 @@ def tune(
         report["comparison"], picks = search.compare(spec, out, report, gradient,
                                                      progress=progress)  # fmt: skip
     elif spec.method != "gradient":
-        rollouts = (spec.steps * spec.population * spec.randomisations * len(spec.plants)
+        rollouts = (spec.steps * spec.population * spec.randomisations * spec.runs_per_draw
                     * tune_lib.GRADIENT_COST)  # fmt: skip
         budget = spec.budget or rollouts * tune_lib._duration(spec.scenario, spec.duration)
         row = search.search(spec, spec.method, budget, progress=progress)
@@ -93,19 +93,24 @@ def _held_out(spec: tune_lib.TuneSpec, candidates: dict) -> dict:
 
 def _evaluation(spec: tune_lib.TuneSpec, out: Path, candidates: dict) -> dict:
     """`jaxwbc evaluate` of fixed and each {name: Params} on held-out draws, on each plant
-    (evaluation/, or evaluation/PLANT/ with several plants; {plant: report} then)."""
+    at each reading delay (evaluation/, or evaluation/PLANT/, evaluation/DELAY/ or
+    evaluation/PLANT/DELAY/ with several: {"PLANT" or "DELAY" or "PLANT/DELAY": report})."""
     named = {"fixed": candidates["defaults"].fixed_admittance(), **candidates}
     reports = {}
     for plant in spec.plants:
-        evaluation = EvaluationSpec(
-            scenarios=(EvaluatedScenario(spec.scenario, None, spec.duration, spec.sensor_delay),),
-            plant=plant, draws=spec.evaluation_draws,
-            seed=spec.seed + 1_000_003,  # never the training draws' stream
-        )  # fmt: skip
-        folder = out / "evaluation" / (plant if len(spec.plants) > 1 else "")
-        report = evaluate_lib.evaluate_controllers(evaluation, folder, named)
-        reports[plant] = next(iter(report.values()))
-    return reports if len(spec.plants) > 1 else reports[spec.plants[0]]
+        for delay in spec.sensor_delay:
+            evaluation = EvaluationSpec(
+                scenarios=(EvaluatedScenario(spec.scenario, None, spec.duration, delay),),
+                plant=plant, draws=spec.evaluation_draws,
+                seed=spec.seed + 1_000_003,  # never the training draws' stream
+            )  # fmt: skip
+            parts = [plant] * (len(spec.plants) > 1) + [f"delay_{1e3 * delay:g}ms"] * (
+                len(spec.sensor_delay) > 1
+            )
+            folder = out / "evaluation" / "/".join(parts)
+            report = evaluate_lib.evaluate_controllers(evaluation, folder, named)
+            reports["/".join(parts)] = next(iter(report.values()))
+    return reports if len(reports) > 1 else next(iter(reports.values()))
 
 
 def _plot_loss(path: Path, history) -> None:
