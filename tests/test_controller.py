@@ -8,6 +8,8 @@ import jax
 import jax.numpy as jnp
 import numpy as np
 import pytest
+from defaults import DT, PARAMS
+from defaults import ROBOT_UNLOADED as ROBOT
 from hypothesis import HealthCheck, given, settings
 
 import jaxwbc
@@ -17,9 +19,6 @@ from jaxwbc.control.tank import TankParams
 
 # The closed loops below give the controller the hand's wrench as the reading: a load
 # with no inertia for the sensor, so the robot declares none (`jaxwbc.control.load`).
-ROBOT = jaxwbc.Robot.mir100_ur10e(jnp.float64).without_load()
-PARAMS = jaxwbc.Params.default(jnp.float64)
-DT = 0.002
 MAX_OBSTACLES = 2
 STEPS = 2500  # every closed-loop safety test runs this long: one compile
 

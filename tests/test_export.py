@@ -13,15 +13,13 @@ import jax
 import jax.numpy as jnp
 import numpy as np
 import pytest
+from defaults import DT, PARAMS, ROBOT
 
 import jaxwbc
 from jaxwbc import export
 from jaxwbc.control import kinematics
 from jaxwbc.export import artifact, packing
 
-ROBOT = jaxwbc.Robot.mir100_ur10e(jnp.float64)
-PARAMS = jaxwbc.Params.default(jnp.float64)
-DT = 0.002
 STEPS = 150
 EXAMPLE = Path(__file__).resolve().parents[1] / "examples" / "run_exported.py"
 

@@ -10,6 +10,7 @@ import jax.numpy as jnp
 import mujoco
 import numpy as np
 import pytest
+from defaults import ROBOT
 
 from jaxwbc import ConfigError
 from jaxwbc.control import kinematics as K
@@ -18,7 +19,6 @@ from jaxwbc.selfcheck import finite_difference_twist, random_states
 from jaxwbc.sim import model as sim_model
 
 N_CONFIGS = 200
-ROBOT = Robot.mir100_ur10e(jnp.float64)
 
 
 @jax.jit

@@ -12,6 +12,7 @@ import jax
 import jax.numpy as jnp
 import numpy as np
 import pytest
+from defaults import PARAMS, ROBOT, ROBOT_UNLOADED
 
 import jaxwbc
 from jaxwbc.control.controller import Command
@@ -24,8 +25,7 @@ from jaxwbc.sim.mjx_plant import MjxPlant
 from jaxwbc.sim.plant import transported_wrench
 
 ROOT = Path(__file__).resolve().parents[1]
-ROBOT = jaxwbc.Robot.mir100_ur10e()
-KINEMATIC = KinematicPlant(ROBOT.without_load())  # the paper's massless plank
+KINEMATIC = KinematicPlant(ROBOT_UNLOADED)
 
 _rollout = jax.jit(loop.rollout)
 _rollout_batch = jax.jit(jax.vmap(loop.rollout, in_axes=(None, 0, None)))
@@ -142,7 +142,7 @@ def test_hand_impedance_and_randomisation_ranges():
 def corridor():
     """One run of the corridor: [default params, fixed admittance], kinematic plant."""
     scenario = scenario_lib.builtin("corridor")
-    params = jaxwbc.Params.default()
+    params = PARAMS
     metrics, log = _rollout_batch(scenario, stack(params, params.fixed_admittance()), KINEMATIC)
     return scenario, params, metrics, log
 
@@ -205,7 +205,7 @@ def test_a_delayed_scenario_gives_the_controller_the_reading_of_n_periods_ago():
     scenario = scenario_lib.builtin("straight").replace(duration=1.6, log_every=1)
     delayed = scenario.replace(sensor_delay=n * scenario.dt)
     assert delayed.sensor_delay_steps == n
-    _, log = jax.jit(loop.rollout)(delayed, jaxwbc.Params.default())
+    _, log = jax.jit(loop.rollout)(delayed, PARAMS)
     force, read = np.asarray(log.hand_force), np.asarray(log.wrench)[:, :3]
     assert np.abs(force).max() > 1.0  # the operator pulls within the run
     np.testing.assert_allclose(read[n:], force[:-n], rtol=0, atol=1e-12)
@@ -217,7 +217,7 @@ def test_a_delayed_scenario_gives_the_controller_the_reading_of_n_periods_ago():
 
 def test_vmap_over_8_params_equals_8_separate_rollouts():
     scenario = scenario_lib.builtin("straight").replace(duration=0.6)
-    base = jaxwbc.Params.default()
+    base = PARAMS
     settings = [
         base.replace(
             alpha_a=jnp.asarray(2.0 * i),
@@ -244,7 +244,7 @@ def test_the_carry_is_batched_from_the_start_and_unchanged_to_the_bit():
     change a bit, -0.0 included, even with inf and NaN among the params; and under vmap
     over params its evolving leaves come out batched, the constant ones not."""
     scenario = scenario_lib.builtin("straight").replace(duration=0.2)
-    params = jaxwbc.Params.default()
+    params = PARAMS
     carry = loop.start(scenario, params, KINEMATIC)
     carry = carry._replace(sample=jax.tree.map(lambda x: -0.0 * jnp.ones_like(x)
                                                if jnp.issubdtype(x.dtype, jnp.floating) else x,
@@ -272,7 +272,7 @@ def test_rollout_is_differentiable_with_checkpointing():
     scenario = scenario_lib.builtin("straight").replace(duration=1.2)
 
     def effort(alpha_a):
-        params = jaxwbc.Params.default().replace(alpha_a=alpha_a)
+        params = PARAMS.replace(alpha_a=alpha_a)
         return loop.rollout(scenario, params, KINEMATIC, checkpoint=True)[0].effort_mean
 
     # one compile: the differences' values come from the gradient's program
@@ -377,7 +377,7 @@ def test_mjx_ft_reading_equals_the_operator_force_at_the_tool(mjx_plant, motion)
 def corridor_mjx(mjx_plant):
     """The corridor on the default (MJX) plant: [default params, fixed admittance]."""
     scenario = scenario_lib.builtin("corridor")
-    params = jaxwbc.Params.default()
+    params = PARAMS
     metrics, log = _rollout_batch(scenario, stack(params, params.fixed_admittance()), mjx_plant)
     return scenario, params, metrics, log
 

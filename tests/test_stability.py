@@ -14,13 +14,13 @@ import jax
 import jax.numpy as jnp
 import numpy as np
 import pytest
+from defaults import PARAMS, ROBOT
 from hypothesis import HealthCheck, given, settings
 from hypothesis import strategies as st
 
 import jaxwbc
 from jaxwbc.control import admittance
 
-PARAMS = jaxwbc.Params.default()
 HAND_LIMIT = 25.0  # N: the simulated operator's force limit
 
 
@@ -207,11 +207,10 @@ def _at_rest(params, seconds=2.0, dt=0.002, push=None, delay=0):
     from jaxwbc.sim import mjx_plant
     from jaxwbc.sim import model as model_lib
 
-    robot = jaxwbc.Robot.mir100_ur10e()
     model = model_lib.load_model()
     data = mujoco.MjData(model)
     n = mjx_plant._CONTROLLED
-    data.qpos[:n] = np.concatenate([np.zeros(3), np.asarray(robot.q_home)])
+    data.qpos[:n] = np.concatenate([np.zeros(3), np.asarray(ROBOT.q_home)])
     mujoco.mj_forward(model, data)
     name = lambda kind, label: mujoco.mj_name2id(model, kind, label)  # noqa: E731
     tool = name(mujoco.mjtObj.mjOBJ_SITE, "tool")
@@ -219,9 +218,9 @@ def _at_rest(params, seconds=2.0, dt=0.002, push=None, delay=0):
     force = model.sensor_adr[name(mujoco.mjtObj.mjOBJ_SENSOR, "ft_force")]
     torque = model.sensor_adr[name(mujoco.mjtObj.mjOBJ_SENSOR, "ft_torque")]
     h = float(model.opt.timestep)
-    servo = jax.jit(functools.partial(mjx_plant.servo_setpoint, robot), static_argnums=4)
+    servo = jax.jit(functools.partial(mjx_plant.servo_setpoint, ROBOT), static_argnums=4)
     calibrate = jax.jit(mjx_plant.calibrated_wrench)
-    step = jax.jit(lambda state, obs: jaxwbc.step(params, robot, state, obs, dt))
+    step = jax.jit(lambda state, obs: jaxwbc.step(params, ROBOT, state, obs, dt))
 
     def observe():
         wrench = calibrate(
@@ -233,7 +232,7 @@ def _at_rest(params, seconds=2.0, dt=0.002, push=None, delay=0):
 
     end = name(mujoco.mjtObj.mjOBJ_SITE, "plank_end")
     first = observe()
-    state, reference = jaxwbc.init(params, robot, first), jnp.asarray(data.qpos[:n])
+    state, reference = jaxwbc.init(params, ROBOT, first), jnp.asarray(data.qpos[:n])
     in_transit = collections.deque([first] * delay)
     readings, tanks, indices = [], [], []
     steps = round(seconds / dt)
@@ -379,8 +378,7 @@ def test_under_the_collaborative_speed_box_the_shuttle_does_not_ring():
     from jaxwbc.sim import scenario as scenario_lib
     from jaxwbc.sim.loop import rollout
 
-    robot = jaxwbc.Robot.mir100_ur10e()
-    params = PROFILES["collaborative"].params(PARAMS, robot)
+    params = PROFILES["collaborative"].params(PARAMS, ROBOT)
     scenario = scenario_lib.load("shuttle")
     metrics, log = jax.jit(lambda p: rollout(scenario, p))(params)
     box = float(params.motion.wheel_speed_max)
