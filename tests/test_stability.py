@@ -195,6 +195,17 @@ def test_the_operators_that_cycled_now_need_less_effort_than_with_the_fixed_admi
 # --- the real port: the plank's inertia in the reading ---------------------------------
 
 
+# One compile per flag setting (the presets'), shared by every run below.
+_step = jax.jit(jaxwbc.step, static_argnames="dt")
+
+
+@functools.cache
+def _mjx_plant_parts():
+    from jaxwbc.sim import mjx_plant
+
+    return jax.jit(mjx_plant.servo_setpoint, static_argnums=5), jax.jit(mjx_plant.calibrated_wrench)
+
+
 def _at_rest(params, seconds=2.0, dt=0.002, push=None, delay=0):
     """The controller on the shipped model in native MuJoCo (the MJX plant's model, servos
     and calibration, without its compile), no hand force, or `push` (N, world) at the far
@@ -218,9 +229,9 @@ def _at_rest(params, seconds=2.0, dt=0.002, push=None, delay=0):
     force = model.sensor_adr[name(mujoco.mjtObj.mjOBJ_SENSOR, "ft_force")]
     torque = model.sensor_adr[name(mujoco.mjtObj.mjOBJ_SENSOR, "ft_torque")]
     h = float(model.opt.timestep)
-    servo = jax.jit(functools.partial(mjx_plant.servo_setpoint, ROBOT), static_argnums=4)
-    calibrate = jax.jit(mjx_plant.calibrated_wrench)
-    step = jax.jit(lambda state, obs: jaxwbc.step(params, ROBOT, state, obs, dt))
+    servo_setpoint, calibrate = _mjx_plant_parts()
+    servo = functools.partial(servo_setpoint, ROBOT)
+    step = functools.partial(_step, params, ROBOT, dt=dt)
 
     def observe():
         wrench = calibrate(
