@@ -17,8 +17,8 @@ from jaxwbc import ConfigError
 from jaxwbc.control import admittance, controller, kinematics
 from jaxwbc.control.tank import TankParams
 
-# The closed loops below give the controller the hand's wrench as the reading: a load
-# with no inertia for the sensor, so the robot declares none (`jaxwbc.control.load`).
+# ROBOT is the unloaded one: the closed loops below give the controller the hand's wrench
+# as the reading, a load with no inertia for the sensor (`jaxwbc.control.load`).
 MAX_OBSTACLES = 2
 STEPS = 2500  # every closed-loop safety test runs this long: one compile
 

@@ -87,7 +87,7 @@ def test_arm_only_zeroes_exactly_the_wheel_columns():
 def test_shipped_model_is_generated_from_the_robot():
     with open(sim_model.asset_path()) as f:
         shipped = f.read()
-    assert shipped == sim_model.mjcf(Robot.mir100_ur10e(jnp.float64))
+    assert shipped == sim_model.mjcf(ROBOT)
 
 
 @pytest.fixture(scope="module")

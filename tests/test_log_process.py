@@ -165,6 +165,7 @@ def test_a_known_shape_fills_the_row_flatten_would_and_any_other_shape_is_refuse
             row = np.full(log_process.ROW, np.nan)
             same = log_process.flatten(other)[0] == leaves
             if template.fill(other, row):
+                assert same  # only a message of the template's own layout is filled
                 expected = np.concatenate([np.atleast_1d(np.asarray(v, np.float64))
                                            for v in log_process.flatten(other)[1]])  # fmt: skip
                 np.testing.assert_array_equal(row[: expected.size], expected)

@@ -370,7 +370,8 @@ def test_the_settings_split_over_two_devices_get_the_losses_they_get_on_one():
     is one such batch. Each device evaluates its share, compiled once, and every
     setting's losses are the ones it gets on a single device (to rounding: XLA
     vectorises a batch of one setting per device differently from a batch of two). The
-    gradient population's update is split by the same `split_over`."""
+    gradient population's update goes through the same `split_over`; only the forward
+    batches are checked here (the update's compile would double the test's time)."""
     import json
     import subprocess
     import sys

@@ -57,7 +57,7 @@ def search(spec: tune_lib.TuneSpec, name: str, budget: float, *, progress=True) 
     from tqdm import tqdm
 
     _, base, _, _, forward = tune_lib._compiled(spec)
-    # a draw is one rollout per plant
+    # a draw is one rollout per plant and reading delay
     duration = tune_lib._duration(spec.scenario, spec.duration) * spec.runs_per_draw
     selection = spec.population * spec.selection_draws * duration
     settings = max(spec.population, int((budget - selection) // (spec.randomisations * duration)))
@@ -177,8 +177,9 @@ def markdown(comparison: dict) -> str:
     n = comparison["held_out_draws"]
     lines = [
         f"{len(comparison['coordinates'])} coordinates; {n} held-out runs on the "
-        f"{tune_lib._runs_on(comparison.get('plants', ['kinematic']))}; ratios of mean "
-        "loss with paired bootstrap 95% CIs.",
+        f"{tune_lib._runs_on(comparison.get('plants', ['kinematic']))}"
+        f"{tune_lib._delays_in_words(comparison.get('sensor_delays', [0.0]))}; ratios of mean loss "
+        "with paired bootstrap 95% CIs.",
         "",
         "| method | settings | simulated s | wall s | loss / fixed [95% CI] | "
         "gradient / this [95% CI] | robust loss | worst draw | oscillating |",

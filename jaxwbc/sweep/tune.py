@@ -123,7 +123,9 @@ METHODS = ("gradient", "halton", "random", "cmaes")
 GRADIENT_COST = 8.6
 """A gradient rollout's cost in forward rollouts, for a search run alone without a
 `budget`: measured by `sweeps/tune_robust.toml`'s run (16 starts x 6 draws of 10 s, two
-cores, 2026-12-17; 5.3 on 0.6 s rollouts); a run with `--baselines` measures its own."""
+cores shared with other runs, 2026-12-17; 5.3 on 0.6 s rollouts). On an idle machine it
+was 5.9 there and 6.6 on the shuttle (2026-12-22), so a search alone gets somewhat more
+than the population's compute; a run with `--baselines` measures its own."""
 _WEIGHTS = {"effort": 1.0, "tracking": 10.0, "tank": 10.0, "violation": 1e3, "faults": 1.0,
             "tank_margin": 0.5, "oscillation": 10.0, "cvar": 1.0,
             "cvar_share": 0.1}  # fmt: skip
@@ -218,7 +220,7 @@ class TuneSpec(SpecFile):
     selection_draws: int = 8  # draws on which the final starts are compared
     method: str = "cmaes"  # what writes tuned_params.json: "gradient" or a baseline
     budget: float | None = None  # simulated s of a baseline run alone (None: the
-    #   population's steps x starts x draws x duration x GRADIENT_COST)
+    #   population's steps x starts x draws x runs per draw x duration x GRADIENT_COST)
 
     @classmethod
     def from_dict(cls, data: dict, source: str = "tuning spec") -> TuneSpec:
@@ -507,7 +509,8 @@ def _simulations(spec: TuneSpec) -> list:
     plant-major."""
     scenarios = [scenario_lib.load(spec.scenario, duration=spec.duration, sensor_delay=delay)
                  for delay in spec.sensor_delay]  # fmt: skip
-    return [(scenario, make_plant(name)) for name in spec.plants for scenario in scenarios]
+    plants = [make_plant(name) for name in spec.plants]  # one MJX model, not one per delay
+    return [(scenario, plant) for plant in plants for scenario in scenarios]
 
 
 # key streams: training draws, held-out draws, selection draws, the baselines' draws
@@ -714,13 +717,13 @@ def _compute(spec: TuneSpec, step_seconds, forward_seconds: float, seconds: floa
     """The gradient population's compute in simulated seconds: every rollout's duration,
     a gradient pass at its cost relative to a forward pass measured in this run (a step's
     wall time per rollout over the selection's), and the two selection passes."""
-    duration, plants = _duration(spec.scenario, spec.duration), spec.runs_per_draw
+    duration, runs = _duration(spec.scenario, spec.duration), spec.runs_per_draw
     per_gradient = (np.median(step_seconds[1:] or step_seconds or [np.nan])
-                    / (spec.population * spec.randomisations * plants))  # fmt: skip
-    per_forward = forward_seconds / (spec.population * spec.selection_draws * plants)
+                    / (spec.population * spec.randomisations * runs))  # fmt: skip
+    per_forward = forward_seconds / (spec.population * spec.selection_draws * runs)
     ratio = float(per_gradient / per_forward) if per_forward > 0 else float("nan")
-    gradient_runs = spec.steps * spec.population * spec.randomisations * plants
-    forward_runs = 2 * spec.population * spec.selection_draws * plants
+    gradient_runs = spec.steps * spec.population * spec.randomisations * runs
+    forward_runs = 2 * spec.population * spec.selection_draws * runs
     return {
         "gradient_cost": ratio,  # one gradient rollout in forward rollouts
         "gradient_rollouts": gradient_runs,
@@ -777,10 +780,14 @@ def _runs(
 ) -> str:
     """What a spec simulates, in words: the scenario, its duration (s), the plant(s), the
     readings' delays (a sweep's are present)."""
-    ages = " and ".join(f"{1e3 * d:g}" for d in sensor_delay)
-    delay = f" with readings {ages} ms old" if any(sensor_delay) else ""
     return (f"scenario {scenario!r} for {_duration(scenario, duration):g} s on the "
-            f"{_runs_on(plant)}{delay}")  # fmt: skip
+            f"{_runs_on(plant)}{_delays_in_words(sensor_delay)}")  # fmt: skip
+
+
+def _delays_in_words(sensor_delay) -> str:
+    """' with readings 0 and 4 ms old' ('' where every reading is present)."""
+    ages = " and ".join(f"{1e3 * d:g}" for d in sensor_delay)
+    return f" with readings {ages} ms old" if any(sensor_delay) else ""
 
 
 def _runs_on(plant: str | tuple[str, ...] | list[str]) -> str:

@@ -104,9 +104,11 @@ def _evaluation(spec: tune_lib.TuneSpec, out: Path, candidates: dict) -> dict:
                 plant=plant, draws=spec.evaluation_draws,
                 seed=spec.seed + 1_000_003,  # never the training draws' stream
             )  # fmt: skip
-            parts = [plant] * (len(spec.plants) > 1) + [f"delay_{1e3 * delay:g}ms"] * (
-                len(spec.sensor_delay) > 1
-            )
+            parts = []  # a level of folders only where the spec has more than one
+            if len(spec.plants) > 1:
+                parts.append(plant)
+            if len(spec.sensor_delay) > 1:
+                parts.append(f"delay_{1e3 * delay:g}ms")
             folder = out / "evaluation" / "/".join(parts)
             report = evaluate_lib.evaluate_controllers(evaluation, folder, named)
             reports["/".join(parts)] = next(iter(report.values()))
