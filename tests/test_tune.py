@@ -574,3 +574,39 @@ def test_a_tuning_with_baselines_spends_equal_compute_and_reports_restarts(tmp_p
     np.testing.assert_allclose(row["robust_loss"], float(robust), rtol=1e-9)
     assert row["worst_draw"]["loss"] == pytest.approx(float(np.max(losses)), rel=1e-9)
     assert table["fixed"]["vs_fixed"]["point"] == 1.0
+
+
+def test_the_final_evaluation_runs_each_plant_at_each_delay_in_a_folder_of_its_own(
+    tmp_path, monkeypatch
+):
+    """With two plants and two delays the final evaluation is four `jaxwbc evaluate` runs,
+    each of one plant at one delay, written to evaluation/PLANT/delay_Xms and reported
+    under that name; with one of each it is one run in evaluation/ itself."""
+    from jaxwbc import Params
+
+    calls = []
+
+    def recording(evaluation, folder, named):
+        (scenario,) = evaluation.scenarios
+        calls.append((evaluation.plant, scenario.sensor_delay, folder.relative_to(tmp_path)))
+        return {"report": {"plant": evaluation.plant, "delay": scenario.sensor_delay}}
+
+    monkeypatch.setattr(tune_run.evaluate_lib, "evaluate_controllers", recording)
+    candidates = {"defaults": Params.default()}
+    both = dataclasses.replace(SPEC, plants=("kinematic", "mjx"), sensor_delay=(0.0, 0.004))
+    reports = tune_run._evaluation(both, tmp_path, candidates)
+    expected = [
+        (plant, delay, f"evaluation/{plant}/delay_{ms}ms")
+        for plant in ("kinematic", "mjx")
+        for delay, ms in ((0.0, "0"), (0.004, "4"))
+    ]
+    assert [(p, d, str(f)) for p, d, f in calls] == expected
+    assert reports == {
+        f"{p}/delay_{ms}ms": {"plant": p, "delay": d}
+        for p in ("kinematic", "mjx")
+        for d, ms in ((0.0, "0"), (0.004, "4"))
+    }
+    calls.clear()
+    one = tune_run._evaluation(SPEC, tmp_path, candidates)
+    assert [str(f) for _, _, f in calls] == ["evaluation"]
+    assert one == {"plant": SPEC.plants[0], "delay": 0.0}
