@@ -476,12 +476,14 @@ def test_a_tuning_with_late_readings_simulates_them_and_names_a_bad_delay():
     assert scenario.sensor_delay_steps == 2 and spec.runs_per_draw == 1
     spec = tune_lib.TuneSpec.from_dict({"scenario": "straight", "plant": ["kinematic", "mjx"],
                                         "sensor_delay": [0.0, 0.004]})  # fmt: skip
-    from jaxwbc.sim import plants as plant_lib
-
     runs = [(scenario.sensor_delay_steps, plant) for scenario, plant in tune_lib._simulations(spec)]
     assert [steps for steps, _ in runs] == [0, 2, 0, 2] and spec.runs_per_draw == 4
-    assert [type(plant) for _, plant in runs] == [type(plant_lib.make_plant(name)) for name in
-                                                  ("kinematic",) * 2 + ("mjx",) * 2]  # fmt: skip
+    plants = [plant for _, plant in runs]
+    assert plants[0] is plants[1] and plants[2] is plants[3]  # one plant for both delays
+    from jaxwbc.sim.kinematic_plant import KinematicPlant
+    from jaxwbc.sim.mjx_plant import MjxPlant
+
+    assert (type(plants[0]), type(plants[2])) == (KinematicPlant, MjxPlant)
     assert tune_lib.TuneSpec.from_json(spec.to_json()) == spec
     spec = tune_lib.TuneSpec.from_dict({"scenario": "straight", "sensor_delay": 0.003})
     with pytest.raises(ConfigError) as raised:
