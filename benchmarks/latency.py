@@ -29,6 +29,7 @@ from pathlib import Path
 
 from jaxwbc import runtime
 
+runtime.use_tcmalloc()  # as `jaxwbc run` (JAXWBC_MALLOC=system to compare)
 IN_LINE = "--no-in-line" not in sys.argv
 runtime.configure(in_line=IN_LINE)
 
@@ -144,6 +145,7 @@ def main() -> None:
 
     reference = np.median(rows[-1][1])
     setting = "in-line flags, synchronous dispatch" if IN_LINE else "no in-line flags"
+    setting += f"; {runtime.allocator()}"
     print(f"{args.calls} calls after {args.warmup} warm-up calls (baseline: {baseline_calls}), "
           f"in {rounds} interleaved rounds; {setting}\n")  # fmt: skip
     print("| step | median (us) | p99 (us) | baseline median / this |")

@@ -27,6 +27,7 @@ from pathlib import Path
 
 from jaxwbc import runtime
 
+runtime.use_tcmalloc()  # as `jaxwbc run` (JAXWBC_MALLOC=system to compare)
 runtime.configure(in_line=True)  # as `jaxwbc run`
 
 import jax  # noqa: E402
@@ -114,7 +115,8 @@ def main() -> None:
         folder = Path(folder)
         artifact = export.export_to_file(folder / "c.jaxwbc", jaxwbc.Params.default())
         print(f"loop timing, {args.steps} cycles per rate, artifact + simulated robot"
-              f"{'' if args.pin is None else f', loop pinned to core {args.pin}'}")  # fmt: skip
+              f"{'' if args.pin is None else f', loop pinned to core {args.pin}'}; "
+              f"{runtime.allocator()}")  # fmt: skip
         print("| robot | rate | jitter median / p99 / max (us) | step + I/O p50 / p99 / p99.9 "
               "/ max (us) | misses per 10k | controller steps |")  # fmt: skip
         print("|---|---:|---:|---:|---:|---:|")

@@ -22,6 +22,25 @@ import struct
 import sys
 import time
 
+# First of all, the allocator: a call of the step allocates and frees its buffers, and
+# with gperftools' tcmalloc it runs about 1.5x faster than with glibc's malloc. A process
+# picks its allocator when it starts, so start again with it preloaded where installed
+# (`apt install libtcmalloc-minimal4`; JAXWBC_MALLOC=system keeps the system's).
+_restarted = os.environ.pop("_RUN_EXPORTED_RESTARTED", "")
+if os.environ.get("JAXWBC_MALLOC") != "system" and not _restarted:
+    import ctypes.util
+
+    _tcmalloc = ctypes.util.find_library("tcmalloc_minimal")
+    with open("/proc/self/maps") as _maps:
+        _loaded = any("libtcmalloc" in line for line in _maps)
+    if _tcmalloc and not _loaded:
+        os.environ["LD_PRELOAD"] = f"{_tcmalloc} {os.environ.get('LD_PRELOAD', '')}".strip()
+        os.environ["_RUN_EXPORTED_RESTARTED"] = "1"
+        os.execv(sys.executable, [sys.executable, *sys.orig_argv[1:]])
+    if not _tcmalloc:
+        print("run_exported: note: tcmalloc is not installed; the step runs about 1.5x "
+              "slower with the system's malloc", file=sys.stderr)  # fmt: skip
+
 # Before jax starts: the exported step is one while loop, which XLA:CPU runs in-line, as
 # one kernel, when its state is under this bound (the default, 1 KiB, is below it); the
 # fusion-emitter switch is the one jaxwbc sets for MJX (measured harmless here). The same
@@ -31,8 +50,8 @@ os.environ["XLA_FLAGS"] = " ".join([
     os.environ.get("XLA_FLAGS", ""), "--xla_cpu_use_fusion_emitters=false",
     "--xla_backend_extra_options=xla_cpu_small_while_loop_byte_threshold=100000000",
 ])  # fmt: skip
-import jax
-import numpy as np
+import jax  # noqa: E402
+import numpy as np  # noqa: E402
 
 # one call a period, waited for at once: no hand-over to a dispatch thread
 jax.config.update("jax_cpu_enable_async_dispatch", False)

@@ -101,11 +101,16 @@ def build_parser() -> argparse.ArgumentParser:
 
 
 def main(argv: list[str] | None = None) -> int:
+    """The command line: `argv`, or, where None, this process's own arguments; then the
+    commands that run the controller one step at a time (`run`, `replay`) first restart
+    the process on tcmalloc where the system has it (`runtime.use_tcmalloc`)."""
     parser = build_parser()
     args = parser.parse_args(argv)
     if args.command is None:
         parser.print_help()
         return 0
+    if argv is None and args.command in ("run", "replay"):
+        runtime.use_tcmalloc()
     if args.devices is not None and args.devices < 1:
         parser.error(f"--devices={args.devices}: must be >= 1")
     devices = args.devices

@@ -14,10 +14,17 @@ kernel of generated code, and the exported step is such a loop (`export.artifact
 It is left out of the batched processes (sweeps, tuning, evaluation), whose loops carry
 whole batches and are better run by XLA's runtime. A process wants the same setting for
 the step it records and for its replay, so that both run the same code.
+
+Such a process also wants tcmalloc (`use_tcmalloc`): a call of the in-line step
+allocates and frees its buffers, and with glibc's malloc that took about a quarter of
+its time (the exported step 1.5x faster with tcmalloc, `docs/robot.md`). An allocator
+is chosen when a process starts, so `use_tcmalloc` starts the process again with it
+preloaded (`LD_PRELOAD`), before jax has done anything.
 """
 
 from __future__ import annotations
 
+import ctypes.util
 import os
 import sys
 
@@ -87,6 +94,66 @@ def available_cores() -> int:
 def _jax_backend_started() -> bool:
     xla_bridge = sys.modules.get("jax._src.xla_bridge")
     return bool(xla_bridge is not None and getattr(xla_bridge, "_backends", None))
+
+
+TCMALLOC_LIBRARIES = ("tcmalloc_minimal", "tcmalloc")
+"""gperftools' allocator, as `ctypes.util.find_library` names it (Debian and Ubuntu:
+`apt install libtcmalloc-minimal4`; Fedora: `gperftools-libs`)."""
+SYSTEM_MALLOC = "JAXWBC_MALLOC"
+"""Set to "system" to keep the C library's malloc (`use_tcmalloc` then does nothing)."""
+_RESTARTED = "JAXWBC_TCMALLOC_RESTARTED"  # set for the restarted process: restart once
+
+
+def tcmalloc_loaded() -> bool:
+    """Whether this process's allocator is tcmalloc (a library of its memory map)."""
+    try:
+        with open("/proc/self/maps") as maps:
+            return any("libtcmalloc" in line for line in maps)
+    except OSError:
+        return False
+
+
+def find_tcmalloc() -> str | None:
+    """The shared library's name the dynamic loader resolves, or None where not installed."""
+    for name in TCMALLOC_LIBRARIES:
+        found = ctypes.util.find_library(name)
+        if found:
+            return found
+    return None
+
+
+def use_tcmalloc() -> None:
+    """Make this process run on tcmalloc: restart it (same pid, same arguments) with the
+    library preloaded where the system has it and it is not loaded yet. Call it first
+    thing in `__main__`: the restart runs the program again from the top. Where it cannot
+    (not installed, `JAXWBC_MALLOC=system`, a preload that did not take), it returns and
+    the process goes on with the system's malloc: `allocator()` says which and why.
+    """
+    restarted = os.environ.pop(_RESTARTED, None)
+    if restarted or tcmalloc_loaded() or os.environ.get(SYSTEM_MALLOC) == "system":
+        return
+    library = find_tcmalloc()
+    if library is None:
+        return
+    os.environ["LD_PRELOAD"] = f"{library} {os.environ.get('LD_PRELOAD', '')}".strip()
+    os.environ[_RESTARTED] = "1"
+    sys.stdout.flush()
+    sys.stderr.flush()
+    os.execv(sys.executable, [sys.executable, *sys.orig_argv[1:]])
+
+
+def allocator() -> str:
+    """One line for a start-up message: which malloc this process runs on, and, where it
+    is the system's, why and what it costs."""
+    if tcmalloc_loaded():
+        return "malloc: tcmalloc"
+    if os.environ.get(SYSTEM_MALLOC) == "system":
+        return f"malloc: the system's ({SYSTEM_MALLOC}=system)"
+    library = find_tcmalloc()
+    if library is None:
+        return ("malloc: the system's, tcmalloc is not installed (the step runs about "
+                "1.5x faster with it: apt install libtcmalloc-minimal4)")  # fmt: skip
+    return f"malloc: the system's, {library} is installed but not preloaded (LD_PRELOAD)"
 
 
 def in_line_enabled() -> bool:

@@ -7,6 +7,7 @@ from __future__ import annotations
 
 import dataclasses
 import math
+import os
 import re
 import subprocess
 import sys
@@ -18,7 +19,7 @@ import numpy as np
 import pytest
 from realtime_runs import PACE_RULES, PERIOD, RATE, RELAXED
 
-from jaxwbc import mcap_log
+from jaxwbc import mcap_log, runtime
 from jaxwbc.deploy import faults as faults_lib
 from jaxwbc.deploy import realtime, speed_profile
 from jaxwbc.deploy.backend import ArtifactBackend
@@ -112,6 +113,45 @@ def test_realtime_mode_takes_fifo_and_locked_memory_or_says_why_not(
     assert os.sched_getscheduler(thread) == before  # undone when the run ends
 
 
+@pytest.mark.skipif(len(os.sched_getaffinity(0)) < 2, reason="needs two cores to pin to one")
+def test_a_pinned_loop_keeps_the_processes_it_started_off_its_core(live, tmp_path):
+    """With `pin`, the loop's thread runs on that core alone, every thread of a process
+    the run started (here one with a thread of its own, as the simulated robot's and the
+    log writer's processes are) is moved to the other cores after the warm-up, this
+    process's other threads stay where they were (XLA's pools serve the step), and the
+    run's end gives the loop's thread its cores back."""
+    cores = os.sched_getaffinity(0)
+    core = max(cores)
+    child = subprocess.Popen([sys.executable, "-c", "import threading, time; "
+                              "threading.Thread(target=time.sleep, args=(60,)).start(); "
+                              "time.sleep(60)"])  # fmt: skip
+    seen, physics = [], []
+
+    class Watched(SimRobot):
+        def read(self):
+            seen.append(os.sched_getaffinity(threading.get_native_id()))
+            return super().read()
+
+    robot = Watched("shuttle")
+    robot.on_tick = lambda: physics.append(os.sched_getaffinity(0))  # 0: this thread
+    path = tmp_path / "run.mcap"
+    loop = RealTimeLoop(robot, live, rate=RATE, watchdog=RELAXED, pin=core,
+                        log=mcap_log.McapLog(path, {}))  # fmt: skip
+    try:
+        time.sleep(0.2)  # the child's thread has started
+        loop.run(0.3)
+        threads = [int(t) for t in os.listdir(f"/proc/{child.pid}/task")]
+        assert len(threads) == 2 and all(os.sched_getaffinity(t) == cores - {core} for t in threads)
+    finally:
+        child.kill()
+    assert seen[-1] == {core} and physics[-1] == cores  # a thread of this process stays
+    (start,) = [m for _, m in mcap_log.read(path)[1]["/jaxwbc/event"] if m["kind"] == "start"]
+    # the child, and any other this process started before (multiprocessing's tracker)
+    assert re.search(f"core {core} kept from the [1-9][0-9]* processes this one started",
+                     start["detail"]), start["detail"]  # fmt: skip
+    assert os.sched_getaffinity(0) == cores  # the loop's thread (this one, here)
+
+
 @pytest.mark.parametrize("controller", ["artifact", "live"])
 def test_a_default_run_on_the_simulated_robot_runs_the_controller_every_cycle(
     controller, exported_artifact, tmp_path
@@ -137,6 +177,10 @@ def test_a_default_run_on_the_simulated_robot_runs_the_controller_every_cycle(
         capture_output=True, text=True, timeout=300,
     )  # fmt: skip
     assert done.returncode == 0, done.stderr[-2000:]
+    # it restarted on tcmalloc where this machine has it, and says which malloc it runs
+    tcmalloc = runtime.find_tcmalloc() and os.environ.get(runtime.SYSTEM_MALLOC) != "system"
+    allocator = "malloc: tcmalloc" if tcmalloc else "malloc: the system's"
+    assert f"run: {allocator}" in done.stdout, done.stdout
     topics = mcap_log.read(path)[1]
     events = [m for _, m in topics["/jaxwbc/event"]]
     warnings = [e["detail"] for e in events if e["kind"] == "warning"]

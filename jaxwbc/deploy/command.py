@@ -120,7 +120,7 @@ def run_command(args: argparse.Namespace) -> int:
     # one call a cycle, waited for at once: dispatching it to another thread only adds a
     # hand-over to the cycle
     jax.config.update("jax_cpu_enable_async_dispatch", False)
-    from jaxwbc import __version__, files, params_file
+    from jaxwbc import __version__, files, params_file, runtime
     from jaxwbc.control.controller import Params
     from jaxwbc.control.robot import Robot
     from jaxwbc.deploy import backend as backend_lib
@@ -160,6 +160,7 @@ def run_command(args: argparse.Namespace) -> int:
         "watchdog": loop.watchdog.config.__dict__, "robot": args.robot,
         "scenario": args.scenario if args.robot == "sim" else None, "inject": args.inject,
         "versions": {"jaxwbc": __version__, "jax": jax.__version__},
+        "malloc": runtime.allocator(),
     }  # fmt: skip
     loop.log = LogProcess(args.log, metadata)  # encoded and written off the loop's core
 
@@ -172,6 +173,7 @@ def run_command(args: argparse.Namespace) -> int:
     signal.signal(signal.SIGTERM, stop)
     print(f"run: {args.robot} robot at {args.rate:g} Hz, {args.profile} profile, log {args.log}"
           " (Ctrl-C stops; kill -USR1 resets a latched stop)", flush=True)  # fmt: skip
+    print(f"run: {runtime.allocator()}", flush=True)
 
     def started():
         if loop.startup_warning:

@@ -4,10 +4,12 @@ Scheduling is by `time.perf_counter()`: cycle k is due at t0 + k / rate; the loo
 sleeps until `SPIN` before it, then spins to it, as ur_rtde's `waitPeriod` does. A
 cycle that starts more than a whole period late skips to the next due time (each
 skipped period counts as a miss). With `pin` the loop's thread is pinned to that core
-(`os.sched_setaffinity` on its thread id). With `realtime`, after the compile, the loop's
-thread takes SCHED_FIFO priority and the process's memory is locked (`deploy.realtime`);
-where the user may not, a one-line `warning` event says which and the loop runs in the
-normal mode. Both are undone when the run ends.
+(`os.sched_setaffinity` on its thread id) and, after the warm-up, the processes the
+run started (the simulated robot, the log's writer) move to the other cores
+(`deploy.realtime.keep_core`). With `realtime`,
+after the compile, the loop's thread takes SCHED_FIFO priority and the process's memory
+is locked (`deploy.realtime`); where the user may not, a one-line `warning` event says
+which and the loop runs in the normal mode. All are undone when the run ends.
 
 One cycle:
 
@@ -153,6 +155,7 @@ class RealTimeLoop:
         self.summary = RunSummary()
         self._stale_at_start = False
         self.startup: dict = {}
+        self.pinned = ""  # with `pin`: what was moved off the loop's core
         self.startup_warning: str | None = None
         self.on_start = lambda: None  # called after the warm-up, before the clock starts
         self._t0: float | None = None
@@ -174,12 +177,15 @@ class RealTimeLoop:
         check_timing(duration=duration)
         switch = sys.getswitchinterval()
         undo = lambda: None  # noqa: E731 (the real-time mode's undo, once entered)
+        cores = os.sched_getaffinity(0)  # the run's, given back to the loop's thread after
         try:
+            sys.setswitchinterval(1e-4)  # a background thread hands the GIL back within 0.1 ms
+            self.robot.start()  # before the pin: the threads it starts keep the run's cores
             if self.pin is not None:
                 os.sched_setaffinity(threading.get_native_id(), {self.pin})
-            sys.setswitchinterval(1e-4)  # a background thread hands the GIL back within 0.1 ms
-            self.robot.start()
             compiled = self._warm_up()  # s, reported in the start event
+            if self.pin is not None:  # after the robot, the log and the compile have started
+                self.pinned = realtime_lib.keep_core(self.pin, cores)
             if self.realtime:
                 undo = realtime_lib.enter(self.realtime_state)
                 if getattr(self.robot, "priority", None) is not None:  # the simulated robot's
@@ -189,6 +195,7 @@ class RealTimeLoop:
         finally:
             self._shutdown()
             undo()
+            os.sched_setaffinity(threading.get_native_id(), cores)
             sys.setswitchinterval(switch)
             gc.unfreeze()
         return self.summary
@@ -203,6 +210,8 @@ class RealTimeLoop:
         detail = (f"rate {1 / self.period:g} Hz, profile {self.profile.name}, "
                   f"controller compiled in {compiled:.2f} s, step {1e6 * step:.0f} us, "
                   f"sensor-age bounds {bounds}")  # fmt: skip
+        if self.pinned:
+            detail += f", {self.pinned}"
         if self._stale_at_start:
             detail += ", sensors still stale after 2 s"
         if self.startup_warning:

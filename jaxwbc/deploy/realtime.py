@@ -8,6 +8,12 @@ first. The process's memory is locked as it is touched (`mlockall(MCL_CURRENT |
 MCL_FUTURE | MCL_ONFAULT)`: no page fault waits for the disk, and memory reserved but
 never used is not locked). Where the user may not (no CAP_SYS_NICE or rtprio limit, a
 memlock limit), each says why in one line and the normal mode stays.
+
+A loop pinned to a core (`--pin`) keeps the processes it started (the simulated robot,
+the log's writer) off it (`keep_core`). Pinning the loop alone did not stop the scheduler from
+putting the simulated robot's physics on the loop's core while the loop slept, and the
+loop then woke late (wake-up p99 0.4-1.5 ms beside it, against 1 us beside a robot
+that computes nothing: `benchmarks/loop_timing.py`, docs/robot.md).
 """
 
 from __future__ import annotations
@@ -58,3 +64,53 @@ def enter(state: dict, priority: int = LOOP_PRIORITY):
                 pass
 
     return leave
+
+
+def _threads(pid: int | str = "self") -> list[int]:
+    try:
+        return [int(tid) for tid in os.listdir(f"/proc/{pid}/task")]
+    except OSError:  # it has ended
+        return []
+
+
+def _descendants(pid: int) -> list[int]:
+    """The processes `pid` started, and theirs (from /proc: no psutil)."""
+    parents: dict[int, list[int]] = {}
+    for entry in os.listdir("/proc"):
+        if not entry.isdigit():
+            continue
+        try:
+            with open(f"/proc/{entry}/stat") as stat:
+                # the command may hold spaces and parentheses: the ppid follows the last ")"
+                parent = int(stat.read().rsplit(")", 1)[1].split()[1])
+        except (OSError, IndexError, ValueError):
+            continue
+        parents.setdefault(parent, []).append(int(entry))
+    found, queue = [], [pid]
+    while queue:
+        children = parents.get(queue.pop(), [])
+        found += children
+        queue += children
+    return found
+
+
+def keep_core(core: int, cores: set[int]) -> str:
+    """Move every thread of the processes this one started (the simulated robot, the
+    log's writer) off `core`, onto the rest of `cores` (those the run may use, taken
+    before the loop pinned itself); one line saying what moved. This process's own
+    threads stay where they may run: XLA's thread pools work for the loop's step, and
+    on the other core only (measured) the step waited for them behind the simulated
+    robot's physics (1 kHz: 1500-2200 missed periods per 10k, against 290-1100)."""
+    others = set(cores) - {core}
+    if not others:
+        return f"core {core} shared: this process may run on no other core"
+    moved, children = 0, _descendants(os.getpid())
+    for pid in children:
+        for tid in _threads(pid):
+            try:
+                os.sched_setaffinity(tid, others)
+                moved += 1
+            except OSError:  # ended meanwhile, or not ours to move
+                pass
+    return (f"core {core} kept from the {len(children)} processes this one started "
+            f"({moved} threads, now on cores {sorted(others)})")  # fmt: skip
