@@ -6,15 +6,17 @@ step on a perfect-tracking plant, an obstacle beside the path, a varying push) i
 loop, one step at a time, as a 500 Hz controller would, and the time of every call is
 recorded after a warm-up, the candidates interleaved in rounds (so that the machine's
 drift within the run falls on all of them); median and p99 are reported, and the
-ratios round by round with their spread. The artifact's time includes
-packing the input vector and bringing the output vector back to the host (the state
-stays on the device); the live step's (`jaxwbc.Controller`, the same packed step
-compiled in-process), its packing of the numpy `Observation` and reading the command;
-the baseline's, its NumPy maths and the OSQP update + solve.
+ratios round by round with their spread. The artifact's time includes packing the
+input vector (numpy leaves, as a sensor driver gives them, into one reused vector) and
+bringing the output vector back to the host (the state stays on the device); the live
+step's (`jaxwbc.Controller`, the same packed step compiled in-process), its packing of
+the numpy `Observation` and reading the command; the baseline's, its NumPy maths and
+the OSQP update + solve.
 
-The process runs as `jaxwbc run` does: the in-line flags (`runtime.IN_LINE_FLAGS`) and
-synchronous dispatch; `--no-in-line` leaves both out, as the package did before the step
-was one in-line loop (run both, one after the other, for their ratio).
+The process runs as `jaxwbc run` does: on tcmalloc where the system has it
+(`runtime.use_tcmalloc`), the in-line flags (`runtime.IN_LINE_FLAGS`) and synchronous
+dispatch; `--no-in-line` leaves the flags and the dispatch out, and `JAXWBC_MALLOC=system`
+the allocator, as the package ran before (run both, one after the other, for their ratio).
 
 Run: python benchmarks/latency.py [--calls 100000] [--warmup 2000] [--rounds 12] [--no-in-line]
 """
@@ -105,11 +107,12 @@ def main() -> None:
             Path(folder) / "c.jaxwbc", params, robot, max_obstacles=MAX_OBSTACLES
         )
         loaded = export.load(path)
-    inputs = [loaded.pack_input(obs, DT, k == 0) for k, obs in enumerate(log)]
     carry = {"state": loaded.zero_state()}
+    vector = np.zeros(loaded.layouts["input"]["size"], loaded.dtype)  # reused, as in a loop
 
     def artifact_step(k):
-        carry["state"], output = loaded(inputs[k % LOG_STEPS], carry["state"])
+        inputs = loaded.pack_input(log[k % LOG_STEPS], DT, k == 0, out=vector)
+        carry["state"], output = loaded(inputs, carry["state"])
         return np.asarray(output)
 
     controller = jaxwbc.Controller(params, robot, dt=DT)
