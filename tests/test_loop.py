@@ -114,12 +114,14 @@ def test_realtime_mode_takes_fifo_and_locked_memory_or_says_why_not(
 
 
 @pytest.mark.skipif(len(os.sched_getaffinity(0)) < 2, reason="needs two cores to pin to one")
-def test_a_pinned_loop_keeps_the_processes_it_started_off_its_core(live, tmp_path):
-    """With `pin`, the loop's thread runs on that core alone, every thread of a process
-    the run started (here one with a thread of its own, as the simulated robot's and the
-    log writer's processes are) is moved to the other cores after the warm-up, this
-    process's other threads stay where they were (XLA's pools serve the step), and the
-    run's end gives the loop's thread its cores back."""
+def test_a_pinned_loop_shares_its_core_with_xla_alone(live, tmp_path):
+    """With `pin`, after the warm-up the loop's core holds the loop's thread and XLA's
+    threads (its step waits for them: `realtime.keep_core`), every thread of a process
+    the run started (here one with a thread of its own, as the simulated robot's and
+    the log writer's processes are) runs on the other cores, a Python thread of this
+    process (the in-process robot's physics) stays where it was, and the run's end gives
+    the loop's and XLA's threads their cores back. No XLA thread found (a jaxlib that
+    names them otherwise) fails here rather than slowing the loop unnoticed."""
     cores = os.sched_getaffinity(0)
     core = max(cores)
     child = subprocess.Popen([sys.executable, "-c", "import threading, time; "
@@ -129,7 +131,8 @@ def test_a_pinned_loop_keeps_the_processes_it_started_off_its_core(live, tmp_pat
 
     class Watched(SimRobot):
         def read(self):
-            seen.append(os.sched_getaffinity(threading.get_native_id()))
+            xla = [os.sched_getaffinity(t) for t in realtime.xla_threads()]
+            seen.append((os.sched_getaffinity(threading.get_native_id()), xla))
             return super().read()
 
     robot = Watched("shuttle")
@@ -144,12 +147,15 @@ def test_a_pinned_loop_keeps_the_processes_it_started_off_its_core(live, tmp_pat
         assert len(threads) == 2 and all(os.sched_getaffinity(t) == cores - {core} for t in threads)
     finally:
         child.kill()
-    assert seen[-1] == {core} and physics[-1] == cores  # a thread of this process stays
+    mine, xla = seen[-1]
+    assert mine == {core} and xla and all(c == {core} for c in xla), seen[-1]
+    assert physics[-1] == cores
     (start,) = [m for _, m in mcap_log.read(path)[1]["/jaxwbc/event"] if m["kind"] == "start"]
     # the child, and any other this process started before (multiprocessing's tracker)
-    assert re.search(f"core {core} kept from the [1-9][0-9]* processes this one started",
-                     start["detail"]), start["detail"]  # fmt: skip
+    assert re.search(f"core {core} to the loop and XLA's {len(xla)} threads, the [1-9][0-9]* "
+                     "processes this one started", start["detail"]), start["detail"]  # fmt: skip
     assert os.sched_getaffinity(0) == cores  # the loop's thread (this one, here)
+    assert all(os.sched_getaffinity(t) == cores for t in realtime.xla_threads())
 
 
 @pytest.mark.parametrize("controller", ["artifact", "live"])

@@ -4,9 +4,9 @@ Scheduling is by `time.perf_counter()`: cycle k is due at t0 + k / rate; the loo
 sleeps until `SPIN` before it, then spins to it, as ur_rtde's `waitPeriod` does. A
 cycle that starts more than a whole period late skips to the next due time (each
 skipped period counts as a miss). With `pin` the loop's thread is pinned to that core
-(`os.sched_setaffinity` on its thread id) and, after the warm-up, the processes the
-run started (the simulated robot, the log's writer) move to the other cores
-(`deploy.realtime.keep_core`). With `realtime`,
+(`os.sched_setaffinity` on its thread id) and, after the warm-up, XLA's threads (which
+its step waits for) join it there and the processes the run started (the simulated
+robot, the log's writer) move to the other cores (`deploy.realtime.keep_core`). With `realtime`,
 after the compile, the loop's thread takes SCHED_FIFO priority and the process's memory
 is locked (`deploy.realtime`); where the user may not, a one-line `warning` event says
 which and the loop runs in the normal mode. All are undone when the run ends.
@@ -176,7 +176,7 @@ class RealTimeLoop:
         robot is stopped and closed and the log finished."""
         check_timing(duration=duration)
         switch = sys.getswitchinterval()
-        undo = lambda: None  # noqa: E731 (the real-time mode's undo, once entered)
+        undo = unpin = lambda: None  # the real-time mode's and the pin's undo, once done
         cores = os.sched_getaffinity(0)  # the run's, given back to the loop's thread after
         try:
             sys.setswitchinterval(1e-4)  # a background thread hands the GIL back within 0.1 ms
@@ -185,7 +185,7 @@ class RealTimeLoop:
                 os.sched_setaffinity(threading.get_native_id(), {self.pin})
             compiled = self._warm_up()  # s, reported in the start event
             if self.pin is not None:  # after the robot, the log and the compile have started
-                self.pinned = realtime_lib.keep_core(self.pin, cores)
+                self.pinned, unpin = realtime_lib.keep_core(self.pin, cores)
             if self.realtime:
                 undo = realtime_lib.enter(self.realtime_state)
                 if getattr(self.robot, "priority", None) is not None:  # the simulated robot's
@@ -195,6 +195,7 @@ class RealTimeLoop:
         finally:
             self._shutdown()
             undo()
+            unpin()
             os.sched_setaffinity(threading.get_native_id(), cores)
             sys.setswitchinterval(switch)
             gc.unfreeze()

@@ -9,8 +9,9 @@ MCL_FUTURE | MCL_ONFAULT)`: no page fault waits for the disk, and memory reserve
 never used is not locked). Where the user may not (no CAP_SYS_NICE or rtprio limit, a
 memlock limit), each says why in one line and the normal mode stays.
 
-A loop pinned to a core (`--pin`) keeps the processes it started (the simulated robot,
-the log's writer) off it (`keep_core`). Pinning the loop alone did not stop the scheduler from
+A loop pinned to a core (`--pin`) shares it with XLA's threads alone, the ones its step
+waits for: the processes it started (the simulated robot, the log's writer) move to
+the other cores (`keep_core`). Pinning the loop alone did not stop the scheduler from
 putting the simulated robot's physics on the loop's core while the loop slept, and the
 loop then woke late (wake-up p99 0.4-1.5 ms beside it, against 1 us beside a robot
 that computes nothing: `benchmarks/loop_timing.py`, docs/robot.md).
@@ -22,6 +23,7 @@ import ctypes
 import ctypes.util
 import os
 import threading
+from collections.abc import Callable
 
 LOOP_PRIORITY = 80  # SCHED_FIFO, as ros2_control's controller manager (above the
 #   kernel's interrupt threads only in name: a PREEMPT_RT kernel's are at 50)
@@ -94,16 +96,45 @@ def _descendants(pid: int) -> list[int]:
     return found
 
 
-def keep_core(core: int, cores: set[int]) -> str:
-    """Move every thread of the processes this one started (the simulated robot, the
-    log's writer) off `core`, onto the rest of `cores` (those the run may use, taken
-    before the loop pinned itself); one line saying what moved. This process's own
-    threads stay where they may run: XLA's thread pools work for the loop's step, and
-    on the other core only (measured) the step waited for them behind the simulated
-    robot's physics (1 kHz: 1500-2200 missed periods per 10k, against 290-1100)."""
+XLA_THREADS = ("tf_", "llvm-worker")
+"""How XLA names its threads (its thread pools, `tf_XLAEigen`, `tf_foreach`; its compile
+workers): the threads a step's call hands work to and waits for."""
+
+
+def xla_threads() -> list[int]:
+    """This process's XLA threads (their ids)."""
+    found = []
+    for tid in _threads():
+        try:
+            with open(f"/proc/self/task/{tid}/comm") as comm:
+                if comm.read().startswith(XLA_THREADS):
+                    found.append(tid)
+        except OSError:  # ended meanwhile
+            pass
+    return found
+
+
+def keep_core(core: int, cores: set[int]) -> tuple[str, Callable[[], None]]:
+    """Give `core` to the loop and what its step waits for, and the rest of `cores` (those
+    the run may use, taken before the loop pinned itself) to everything else: this
+    process's XLA threads move onto `core`, every thread of the processes it started
+    (the simulated robot, the log's writer) off it. (One line saying what moved, the
+    undo for the XLA threads.)
+
+    Measured (1 kHz, the simulated robot, `benchmarks/loop_timing.py --pin 1`): with the
+    XLA threads free, the step's call now and then waited ~1.5 ms for one of them queued
+    on the other core behind the robot's physics (500-900 missed periods per 10k);
+    moved off the loop's core, always (1500-2200); on it, none (0-8)."""
     others = set(cores) - {core}
     if not others:
-        return f"core {core} shared: this process may run on no other core"
+        return f"core {core} shared: this process may run on no other core", lambda: None
+    before = {}
+    for tid in xla_threads():
+        try:
+            before[tid] = os.sched_getaffinity(tid)
+            os.sched_setaffinity(tid, {core})
+        except OSError:  # ended meanwhile
+            before.pop(tid, None)
     moved, children = 0, _descendants(os.getpid())
     for pid in children:
         for tid in _threads(pid):
@@ -112,5 +143,15 @@ def keep_core(core: int, cores: set[int]) -> str:
                 moved += 1
             except OSError:  # ended meanwhile, or not ours to move
                 pass
-    return (f"core {core} kept from the {len(children)} processes this one started "
-            f"({moved} threads, now on cores {sorted(others)})")  # fmt: skip
+
+    def undo():
+        for tid, given in before.items():
+            try:
+                os.sched_setaffinity(tid, given)
+            except OSError:
+                pass
+
+    line = (f"core {core} to the loop and XLA's {len(before)} threads, the "
+            f"{len(children)} processes this one started ({moved} threads) on cores "
+            f"{sorted(others)}")  # fmt: skip
+    return line, undo
