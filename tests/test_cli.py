@@ -77,6 +77,8 @@ CASES = [
     (["export", "--params", "{unknown.json}"], "Params.alpha_b"),
     (["export", "--params", "{bad_params.json}"], "Params.beta=1.5"),
     (["export", "--out", "{no_such_dir}/c.jaxwbc"], "cannot write"),
+    (["run", "--pin", "first"], "a core number, auto or none"),
+    (["run", "--pin", "4096"], "must be one of this process's cores"),
     (["evaluate", "{missing.toml}"], "missing.toml: no such evaluation spec"),
     (["evaluate", "{sweep.toml}"], "run it with jaxwbc sweep"),
     (["evaluate", "--params", "{unknown.json}", "--out", "{out}"], "Params.alpha_b"),
@@ -158,3 +160,16 @@ def test_the_example_reports_a_truncated_artifact_in_one_line(bad_inputs, tmp_pa
     lines = result.stderr.strip().splitlines()
     assert result.returncode == 2 and len(lines) == 1, result.stderr
     assert "truncated artifact" in lines[0] and "Traceback" not in result.stderr
+
+
+def test_run_pins_its_loop_to_the_last_core_by_default():
+    """`jaxwbc run`'s default `--pin auto`: the last of this process's cores where it has
+    two or more (the loop then has a core of its own), else unpinned; `none` unpins."""
+    import os
+
+    from jaxwbc.deploy.command import _pin
+
+    cores = sorted(os.sched_getaffinity(0))
+    assert cli.build_parser().parse_args(["run"]).pin == "auto"
+    assert _pin("auto") == (cores[-1] if len(cores) >= 2 else None)
+    assert _pin("none") is None and _pin(str(cores[0])) == cores[0]
