@@ -21,6 +21,7 @@ from jaxwbc.control.live import Controller
 from jaxwbc.control.robot import Robot
 from jaxwbc.deploy.interface import RobotCommand
 from jaxwbc.export.loader import load
+from jaxwbc.export.packing import slots, unpack
 
 
 class Backend(Protocol):
@@ -66,6 +67,12 @@ class ArtifactBackend:
         # the committed output after it would be two jit cache entries (a second compile)
         self._state = jax.device_put(self.loaded.zero_state(), jax.devices()[0])
         self._input = np.zeros(self.loaded.layouts["input"]["size"], self.loaded.dtype)
+        # the output's fields as the info names them, once ("info.fault" -> "fault"; an
+        # artifact exported before the guard's speeds were in the call has none)
+        output = slots(self.loaded.layouts["output"])
+        self._commands = {name: where for name, where, *_ in output if name.startswith("command.")}
+        self._info = [(name.removeprefix("info.").removeprefix("guard."), *rest)
+                      for name, *rest in output if not name.startswith("command.")]  # fmt: skip
 
     def set_params(self, params: ctl.Params) -> None:
         """New parameters for a tunable artifact (its own inputs, no recompile)."""
@@ -82,14 +89,12 @@ class ArtifactBackend:
         # read below (np.asarray waits for it)
         vector = self.loaded.pack_input(obs, dt, reset, out=self._input)
         self._state, output = self.loaded(vector, self._state, self._params)
-        named = self.loaded.unpack_output(output)
+        output = np.asarray(output)
         command = RobotCommand(
-            named.pop("command.wheel_speeds").astype(np.float64, copy=False),
-            named.pop("command.joint_speeds").astype(np.float64, copy=False),
+            output[self._commands["command.wheel_speeds"]].astype(np.float64, copy=False),
+            output[self._commands["command.joint_speeds"]].astype(np.float64, copy=False),
         )
-        # an artifact exported before the guard's speeds were in the call has none
-        return command, {k.removeprefix("info.").removeprefix("guard."): v
-                         for k, v in named.items()}  # fmt: skip
+        return command, unpack(output, self._info)
 
 
 class LiveBackend:

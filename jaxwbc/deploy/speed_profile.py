@@ -95,6 +95,8 @@ class Guard:
         self.profile, self.geometry = profile, geometry
         self.drive_limits = profile.limits(params, geometry)
         self._cartesian = profile.tool_speed is not None or profile.end_speed is not None
+        # host floats, once: float() of a jax scalar costs ~4 us on every cycle
+        self._wheels = float(geometry.wheel_radius), float(geometry.wheel_separation)
         # the geometry compiled in: a call passes three small arrays, not the Robot pytree
         self._point_speeds = jax.jit(functools.partial(point_speeds, geometry))
 
@@ -105,9 +107,7 @@ class Guard:
         u = command.vector()
         ratio = float(np.max(np.abs(u) / self.drive_limits))
         if self.profile.yaw_rate is not None:
-            _, yaw = unicycle_from_wheels(
-                float(self.geometry.wheel_radius), float(self.geometry.wheel_separation), u[0], u[1]
-            )
+            _, yaw = unicycle_from_wheels(*self._wheels, u[0], u[1])
             ratio = max(ratio, abs(yaw) / self.profile.yaw_rate)
         if self._cartesian and (reading is not None or speeds is not None):
             if speeds is None:
