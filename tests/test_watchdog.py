@@ -50,6 +50,28 @@ def test_grip_lost_rule_on_a_release_and_on_a_slow_stop(fall_time, trips):
         assert 1.0 < tripped_at <= 1.0 + delay + 2 * period
 
 
+def test_grip_lost_judges_the_window_as_a_brute_force_maximum_does():
+    """Random pulls and releases, irregular sample times: the rule trips exactly on the
+    cycles where the low-passed force is below `grip_force_to` and its maximum over the
+    last `grip_window` s (every sample, recomputed) above `grip_force_from`."""
+    period = 0.002
+    watchdog = watchdog_lib.Watchdog(watchdog_lib.WatchdogConfig(), period)
+    c, alpha = watchdog.config, watchdog._alpha
+    rng = np.random.default_rng(7)
+    t, filtered, history, expected, got = 0.0, 0.0, [], [], []
+    for level in rng.choice([0.0, 1.0, 12.0, 30.0], size=120):
+        for _ in range(rng.integers(5, 80)):
+            t += period * rng.uniform(0.5, 3.0)
+            force = level + rng.normal(0.0, 1.0)
+            filtered += alpha * (abs(force) - filtered)
+            history.append((t, filtered))
+            window = max(f for s, f in history if t - s <= c.grip_window)
+            expected.append(filtered < c.grip_force_to and window > c.grip_force_from)
+            rules = [rule for rule, _ in watchdog.check(t, _reading(force, t))]
+            got.append("grip-lost" in rules)
+    assert sum(expected) > 20 and got == expected  # it tripped, and on those cycles only
+
+
 def test_safe_stop_ramps_linearly_to_zero_in_the_closed_form_time():
     config = watchdog_lib.WatchdogConfig(wheel_deceleration=10.0, joint_deceleration=2.0,
                                          ramp_time_max=0.5)  # fmt: skip

@@ -241,10 +241,14 @@ class Watchdog:
             trips.append(("wrench-limit", f"|F| = {force:.1f} N (limit {c.force_limit:g}), "
                           f"|tau| = {torque:.1f} N m (limit {c.torque_limit:g})"))  # fmt: skip
         self._filtered += self._alpha * (force - self._filtered)
+        # the window's maximum as a deque of decreasing values (each sample enters and
+        # leaves once): a max over the whole window every cycle was half of this check
+        while self._forces and self._forces[-1][1] <= self._filtered:
+            self._forces.pop()
         self._forces.append((now, self._filtered))
-        while self._forces and now - self._forces[0][0] > c.grip_window:
+        while now - self._forces[0][0] > c.grip_window:  # the newest sample always stays
             self._forces.popleft()
-        if self._filtered < c.grip_force_to and max(f for _, f in self._forces) > c.grip_force_from:
+        if self._filtered < c.grip_force_to and self._forces[0][1] > c.grip_force_from:
             trips.append(("grip-lost", f"the pull fell to {self._filtered:.2f} N from above "
                           f"{c.grip_force_from:g} N within {_ms(c.grip_window)}"))  # fmt: skip
         # The drives' acknowledgement is judged at the reading's own sample time, against
