@@ -114,14 +114,12 @@ def _robot(args, injected):
     return factory()
 
 
-def _pin(value: str | int | None) -> int | None:
+def _pin(value: str) -> int | None:
     """--pin's core: a number, "none", or "auto" (the last of this process's cores, where it
     may run on two or more: the loop then has a core of its own, measured to hold 1 kHz
     beside the simulated robot on two cores where an unpinned loop held 500 Hz only)."""
     from jaxwbc.errors import ConfigError
 
-    if value is None or isinstance(value, int):
-        return value
     if value == "none":
         return None
     if value == "auto":
@@ -178,12 +176,13 @@ def run_command(args: argparse.Namespace) -> int:
     robot = _robot(args, injected)
     loop = RealTimeLoop(robot, backend, rate=args.rate, watchdog=watchdog, profile=profile,
                         pin=args.pin, realtime=args.realtime)  # fmt: skip
+    malloc = runtime.allocator()  # once: where not loaded it asks ldconfig
     metadata = {
         "controller": backend.describe(), "rate": args.rate, "profile": args.profile,
         "watchdog": loop.watchdog.config.__dict__, "robot": args.robot,
         "scenario": args.scenario if args.robot == "sim" else None, "inject": args.inject,
         "versions": {"jaxwbc": __version__, "jax": jax.__version__},
-        "malloc": runtime.allocator(),
+        "malloc": malloc,
     }  # fmt: skip
     loop.log = LogProcess(args.log, metadata)  # encoded and written off the loop's core
 
@@ -196,7 +195,7 @@ def run_command(args: argparse.Namespace) -> int:
     signal.signal(signal.SIGTERM, stop)
     print(f"run: {args.robot} robot at {args.rate:g} Hz, {args.profile} profile, log {args.log}"
           " (Ctrl-C stops; kill -USR1 resets a latched stop)", flush=True)  # fmt: skip
-    print(f"run: {runtime.allocator()}", flush=True)
+    print(f"run: {malloc}", flush=True)
 
     def started():
         if loop.startup_warning:
