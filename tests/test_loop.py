@@ -253,3 +253,52 @@ def test_the_step_computes_the_guards_speeds_in_its_own_call(live, exported_arti
         alone, limited_alone = guard(fast, reading)
         assert limited and limited_alone
         np.testing.assert_allclose(scaled.vector(), alone.vector(), rtol=1e-12)
+
+
+def test_the_steps_reading_checks_trip_as_the_watchdogs_own(live, exported_artifact):
+    """The artifact's and the live controller's outputs carry the reading's numeric
+    checks (finite, |force|, |torque|): on readings that are fine, over the wrench limit,
+    NaN or infinite in each sensor, they equal `Reading.finite` and the norms computed
+    apart, and a watchdog given them trips exactly the rules it trips on its own."""
+    from jaxwbc.deploy.backend import observation
+    from jaxwbc.deploy.watchdog import Watchdog, WatchdogConfig
+
+    artifact = ArtifactBackend(exported_artifact)
+    robot = SimRobot("shuttle", seed=2)
+    robot.start()
+    try:
+        time.sleep(0.2)
+        base = robot.read()
+    finally:
+        robot.close()
+    rng = np.random.default_rng(3)
+    readings = []
+    for k in range(12):
+        wrench = rng.normal(scale=[200, 200, 200, 5, 5, 5] if k % 2 else 5.0, size=6)
+        changes = {"wrench": wrench}
+        if k >= 2:  # a NaN or an inf in one sensor at a time
+            field = ("wrench", "base_pose", "q_arm", "obstacles", "obstacle_velocities")[k % 5]
+            value = np.array(getattr(base, field) if field != "wrench" else wrench, float)
+            value.reshape(-1)[rng.integers(value.size)] = np.nan if k % 3 else np.inf
+            changes[field] = value
+        readings.append(dataclasses.replace(base, **changes))
+    now = max(base.stamps.values())
+    for backend in (artifact, live):
+        alone = Watchdog(WatchdogConfig(), PERIOD)
+        given = Watchdog(WatchdogConfig(), PERIOD)
+        for dog in (alone, given):
+            dog.start(now)
+        finite_seen, rules = set(), set()
+        for reading in readings:
+            _, info = backend.step(observation(reading, 0.0), PERIOD, True)
+            checks = info.get_slice("reading_checks")
+            finite_seen.add(reading.finite())
+            assert (checks[0] == 1.0) == reading.finite()
+            if reading.finite():
+                norms = [np.linalg.norm(reading.wrench[:3]), np.linalg.norm(reading.wrench[3:])]
+                np.testing.assert_allclose(checks[1:], norms, rtol=1e-12)
+            trips = alone.check(now, reading)
+            assert given.check(now, reading, checks) == trips
+            rules |= {rule for rule, _ in trips}
+        assert finite_seen == {True, False}
+        assert {"non-finite", "wrench-limit"} <= rules

@@ -64,6 +64,18 @@ def command_point_speeds(robot: Robot, obs: Observation, command: Command) -> ja
     return point_speeds(robot, obs.base_pose, obs.q_arm, qdot)
 
 
+def reading_checks(obs: Observation) -> jax.Array:
+    """(3,): 1 where every sensor value of `obs` is finite (else 0), the force's and the
+    torque's norm at the tool (N, N m): the watchdog's numeric rules (`non-finite`,
+    `wrench-limit`, the grip filter) read them from the step's own call instead of
+    computing them again on the loop's thread."""
+    sensed = (obs.wrench, obs.base_pose, obs.q_arm, obs.obstacles, obs.obstacle_velocities)
+    finite = jnp.all(jnp.stack([jnp.all(jnp.isfinite(x)) for x in sensed]))
+    wrench = jnp.asarray(obs.wrench)
+    return jnp.stack([finite.astype(wrench.dtype), jnp.linalg.norm(wrench[:3]),
+                      jnp.linalg.norm(wrench[3:])])  # fmt: skip
+
+
 class _Packing:
     """Where each leaf of a pytree lies in one flat vector of `dtype` (ints and bools
     travel as floats: exact for the controller's flags and counters)."""
@@ -148,6 +160,19 @@ class Controller:
             return None
         return self._compiled[2].unpack(self._output)[2]
 
+    @property
+    def output(self) -> np.ndarray | None:
+        """The last step's output vector: its command, info, point speeds and checks
+        (`info_fields` says where), a view that the next step replaces."""
+        return self._output
+
+    @property
+    def info_fields(self) -> tuple[list, dict] | None:
+        """(slots, {name: slot}) of the info, the point speeds and the reading's checks
+        (`reading_checks`) in `output` (the fields of `export.packing.slots`, the same
+        objects on every call)."""
+        return None if self._compiled is None else self._compiled[4]
+
     def init(self, obs: Observation) -> None:
         """Reset the state (admittance at rest, default M and D, initial tank energy)."""
         state = _INIT(self.params, self.robot, obs)
@@ -160,7 +185,7 @@ class Controller:
         """One control step; the diagnostics of the last step are in `self.info`."""
         if self._state_vector is None:
             self.init(obs)
-        observations, _, outputs, compiled = self._compiled
+        observations, _, outputs, compiled, _ = self._compiled
         self._state_vector, output = compiled(observations.pack(obs), self._state_vector)
         self._output = np.asarray(output)
         wheels, joints = outputs.sizes[:2]
@@ -173,13 +198,26 @@ class Controller:
         command, _, info = jax.eval_shape(lambda: step(params, robot, state, obs, dt))
         outputs = _Packing((Command(*(np.zeros(c.shape, c.dtype) for c in command)),
                             Info(*(np.zeros(i.shape, i.dtype) for i in info)),
-                            np.zeros(2, dtype)), dtype)  # fmt: skip
+                            np.zeros(2, dtype), np.zeros(3, dtype)), dtype)  # fmt: skip
 
         def packed(obs_vector, state_vector):
             now = observations.unpack(obs_vector)
             command, new_state, info = step(params, robot, states.unpack(state_vector), now, dt)
             speeds = command_point_speeds(robot, now, command)
-            return states.pack_traced(new_state), outputs.pack_traced((command, info, speeds))
+            checks = reading_checks(now)
+            return states.pack_traced(new_state), outputs.pack_traced((command, info, speeds,
+                                                                       checks))  # fmt: skip
 
         compiled = jax.jit(in_line(packed, (states.size, outputs.size), dtype))
-        return observations, states, outputs, compiled
+        names = [*Command._fields, *Info._fields, "point_speeds", "reading_checks"]
+        spans = zip(names, outputs.offsets[:-1], outputs.offsets[1:], outputs.shapes,
+                    outputs.dtypes, strict=True)  # fmt: skip
+        fields = [(name, slice(int(a), int(b)), tuple(shape), _kind(dtype), dtype.str)
+                  for name, a, b, shape, dtype in spans if name not in Command._fields]  # fmt: skip
+        return observations, states, outputs, compiled, (fields, {f[0]: f for f in fields})
+
+
+def _kind(dtype: np.dtype) -> str:
+    if dtype == np.bool_:
+        return "bool"
+    return "int" if np.issubdtype(dtype, np.integer) else "float"

@@ -34,11 +34,73 @@ class Backend(Protocol):
         """What it is, for the run's log (`replay` rebuilds it from this)."""
         ...
 
-    def step(self, obs: ctl.Observation, dt: float, reset: bool) -> tuple[RobotCommand, dict]:
-        """One control step: the command and the step's info (numpy); `reset` restarts
-        the controller from rest on `obs`. "fault" and "oscillation_index" in the info
-        feed the watchdog, "point_speeds" (tool, far end) the speed guard, where given."""
+    def step(self, obs: ctl.Observation, dt: float, reset: bool) -> tuple[RobotCommand, StepInfo]:
+        """One control step: the command and the step's info; `reset` restarts the
+        controller from rest on `obs`. "fault" and "oscillation_index" in the info feed
+        the watchdog, "point_speeds" (tool, far end) the speed guard, where given. A
+        backend of one's own may return a dict of numpy arrays (`StepInfo.of`)."""
         ...
+
+
+class StepInfo:
+    """A step's info as one vector and where each named field lies in it (`slots`):
+    the loop reads the two or three fields it needs, and the log copies the vector whole
+    into its ring (the writer names the fields), instead of a dict of arrays a cycle.
+
+    `fields` is the same list object on every step of one backend, so that the log
+    recognises the layout it was given by identity."""
+
+    __slots__ = ("_where", "fields", "vector")
+
+    def __init__(self, vector: np.ndarray, fields: list, where: dict):
+        self.vector, self.fields, self._where = vector, fields, where
+
+    @classmethod
+    def of(cls, arrays: dict) -> StepInfo:
+        """The info of a dict of numpy arrays (a backend of one's own)."""
+        named = {name: np.asarray(value) for name, value in arrays.items()}
+        fields, at = [], 0
+        for name, value in named.items():
+            kind = ("bool" if value.dtype == np.bool_ else
+                    "int" if np.issubdtype(value.dtype, np.integer) else "float")  # fmt: skip
+            fields.append((name, slice(at, at + value.size), value.shape, kind, value.dtype.str))
+            at += value.size
+        vector = np.concatenate([value.reshape(-1) for value in named.values()] or [np.zeros(0)])
+        return cls(vector.astype(np.float64), fields, where_of(fields))
+
+    def __getitem__(self, name: str) -> np.ndarray:
+        return self.arrays_of([self._where[name]])[name]
+
+    def get(self, name: str, default=None):
+        return self[name] if name in self._where else default
+
+    def get_slice(self, name: str) -> np.ndarray | None:
+        """The field's values as a flat float view of the vector (None where absent):
+        the loop's reads, without a copy."""
+        slot = self._where.get(name)
+        return None if slot is None else self.vector[slot[1]]
+
+    def scalar(self, name: str, default: float) -> float:
+        """A one-value field as a float (`default` where absent)."""
+        slot = self._where.get(name)
+        return default if slot is None else float(self.vector[slot[1].start])
+
+    def __contains__(self, name: str) -> bool:
+        return name in self._where
+
+    def keys(self):
+        return [name for name, *_ in self.fields]
+
+    def items(self):
+        return self.arrays_of(self.fields).items()
+
+    def arrays_of(self, fields) -> dict:
+        return unpack(self.vector, list(fields))
+
+
+def where_of(fields: list) -> dict:
+    """{name: its slot} of a `StepInfo`'s fields."""
+    return {slot[0]: slot for slot in fields}
 
 
 def observation(reading, time: float) -> ctl.Observation:
@@ -73,6 +135,7 @@ class ArtifactBackend:
         self._commands = {name: where for name, where, *_ in output if name.startswith("command.")}
         self._info = [(name.removeprefix("info.").removeprefix("guard."), *rest)
                       for name, *rest in output if not name.startswith("command.")]  # fmt: skip
+        self._info_where = where_of(self._info)
 
     def set_params(self, params: ctl.Params) -> None:
         """New parameters for a tunable artifact (its own inputs, no recompile)."""
@@ -94,7 +157,7 @@ class ArtifactBackend:
             output[self._commands["command.wheel_speeds"]].astype(np.float64, copy=False),
             output[self._commands["command.joint_speeds"]].astype(np.float64, copy=False),
         )
-        return command, unpack(output, self._info)
+        return command, StepInfo(output, self._info, self._info_where)
 
 
 class LiveBackend:
@@ -116,10 +179,8 @@ class LiveBackend:
         if reset:
             self._controller.init(obs)
         command = self._controller.step(obs)
-        info = dict(self._controller.info._asdict())
-        info["point_speeds"] = self._controller.point_speeds
         return (
             RobotCommand(np.asarray(command.wheel_speeds, np.float64),
-                    np.asarray(command.joint_speeds, np.float64)),
-            info,
+                         np.asarray(command.joint_speeds, np.float64)),
+            StepInfo(self._controller.output, *self._controller.info_fields),
         )  # fmt: skip

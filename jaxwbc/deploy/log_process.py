@@ -265,6 +265,32 @@ class LogProcess:
                 at += len(value)
         self._publish(head, slot, layout, log_time_ns)
 
+    def register(self, codec) -> int | None:
+        """A kind of row of one's own: `codec.messages(row, log_time_ns)` (run in the
+        writer, which gets a pickled copy) gives the (topic, log time ns, message) it
+        stands for. The kind to `publish` rows as, or None where `codec.size` is more than
+        a row holds."""
+        if codec.size > ROW:
+            return None
+        kind = len(self._sizes)
+        self._sizes.append(codec.size)
+        self._send(("codec", kind, codec))
+        return kind
+
+    def claim(self) -> np.ndarray | None:
+        """The next free row, to fill and `publish`; None (and the row counted as
+        dropped) where the ring is full."""
+        head = int(self._counters[_HEAD])
+        if head - int(self._counters[_TAIL]) >= self.capacity:
+            self.dropped += 1
+            return None
+        return self._rows[head % self.capacity]
+
+    def publish(self, kind: int, log_time_ns: int) -> None:
+        """Publish the row `claim` gave, filled, as a row of `kind`."""
+        head = int(self._counters[_HEAD])
+        self._publish(head, head % self.capacity, kind, log_time_ns)
+
     def _publish(self, head: int, slot: int, layout: int, log_time_ns: int) -> None:
         self._header[slot] = (layout, log_time_ns)
         self._counters[_HEAD] = head + 1  # published: the row is complete
@@ -328,7 +354,7 @@ def _serve(path, metadata, exclusive, memory_name, capacity, pipe) -> None:
     counters = np.ndarray((2,), np.int64, memory.buf)
     header = np.ndarray((capacity, 2), np.int64, memory.buf, offset=16)
     rows = np.ndarray((capacity, ROW), np.float64, memory.buf, offset=16 + 16 * capacity)
-    layouts: dict[int, tuple[str, Layout]] = {}
+    layouts: dict = {}  # kind: its codec (a `_Topic`, or one `register`ed)
     pipe.send("ready")
     end, dropped, stamp, orphaned = None, 0, time.time_ns(), False
     try:
@@ -346,8 +372,8 @@ def _serve(path, metadata, exclusive, memory_name, capacity, pipe) -> None:
                 layout, stamp = int(header[slot, 0]), int(header[slot, 1])
                 while layout not in layouts:  # its layout is on the pipe, sent first
                     end, dropped = _take(pipe.recv(), layouts, log, end, dropped)
-                topic, codec = layouts[layout]
-                log.write(topic, stamp, codec.unpack(rows[slot]))
+                for topic, time_ns, message in layouts[layout].messages(rows[slot], stamp):
+                    log.write(topic, time_ns, message)
                 counters[_TAIL] = index + 1
             if end is not None and int(counters[_TAIL]) >= end:
                 break
@@ -369,10 +395,22 @@ def _take(item, layouts, log, end, dropped):
     kind = item[0]
     if kind == "layout":
         _, layout, topic, leaves = item
-        layouts[layout] = (topic, Layout(leaves))
+        layouts[layout] = _Topic(topic, Layout(leaves))
+    elif kind == "codec":
+        layouts[item[1]] = item[2]
     elif kind == "message":
         _, topic, stamp, message = item
         log.write(topic, stamp, message)
     elif kind == "close":
         end, dropped = item[1], item[2]
     return end, dropped
+
+
+class _Topic:
+    """The codec of a `write`'s layout: one message of its topic a row."""
+
+    def __init__(self, topic: str, layout: Layout):
+        self.topic, self.layout = topic, layout
+
+    def messages(self, row: np.ndarray, stamp: int) -> list:
+        return [(self.topic, stamp, self.layout.unpack(row))]

@@ -18,7 +18,7 @@ One cycle:
     running: command = speed_profile.guard(controller.step(obs, dt, reset))
     ramping / latched: command = SafeStop's ramp, then zeros
     robot.send(command)
-    log the cycle's `CycleRecord` (observation, command, info, timing) and events
+    log the cycle's `CycleRecord` (one ring row: `deploy.cycle_record`) and events
 
 `dt` given to the controller is the nominal period, not the measured one: the
 controller's discretisation is fixed, and timing trouble is the deadline rule's job. A
@@ -41,6 +41,7 @@ import time
 import numpy as np
 
 from jaxwbc.deploy import backend as backend_lib
+from jaxwbc.deploy import cycle_record
 from jaxwbc.deploy import realtime as realtime_lib
 from jaxwbc.deploy import speed_profile as profile_lib
 from jaxwbc.deploy import watchdog as watchdog_lib
@@ -97,27 +98,6 @@ class RunSummary:
     )
 
 
-@dataclasses.dataclass(slots=True)
-class CycleRecord:
-    """What one cycle read, ran and sent, and when (perf_counter s): the log's four
-    messages of the cycle are written from it."""
-
-    step: int
-    due: float
-    reading: Reading | None  # None where the read failed
-    command: RobotCommand  # as sent
-    controller_command: RobotCommand | None  # the controller's (or the held) command, if any
-    info: dict  # the step's info where the controller ran
-    ran: bool
-    reset: bool
-    limited: bool  # scaled by the speed guard
-    wake: float
-    read: float
-    controlled: float
-    sent: float
-    missed: bool
-
-
 class RealTimeLoop:
     """Runs `backend` against `robot` at `rate` Hz (see the module docstring).
 
@@ -161,6 +141,10 @@ class RealTimeLoop:
         self._t0: float | None = None
         self._wall0 = time.time_ns()
         self._last_sent = RobotCommand.zero()
+        self._warm_info = self._warm_reading = None  # the log's format is made from them
+        self._format: cycle_record.CycleFormat | None = None  # the log's rows, once started
+        self._row_kind: int | None = None
+        self._clock: cycle_record.Clock | None = None
 
     def request_reset(self) -> None:
         self._reset_requested.set()
@@ -204,6 +188,8 @@ class RealTimeLoop:
     def _loop(self, duration: float | None, compiled: float) -> None:
         self._t0 = time.perf_counter()
         self._wall0 = time.time_ns()
+        self._clock = cycle_record.Clock(self._t0, self._wall0, self.period)
+        self._start_rows()
         self.watchdog.start(self._t0)
         ages = self.watchdog.age_bounds().items()
         bounds = ", ".join(f"{s} {watchdog_lib._ms(b)}" for s, b in ages)
@@ -268,7 +254,7 @@ class RealTimeLoop:
         times = []
         for k in range(WARM_UP_STEPS):
             began = time.perf_counter()
-            command, _ = self.backend.step(obs, self.period, k == 0)
+            command, self._warm_info = self.backend.step(obs, self.period, k == 0)
             self.guard(command, reading)  # its Cartesian speeds compile too
             times.append(time.perf_counter() - began)
         compiled = times[0]
@@ -295,6 +281,7 @@ class RealTimeLoop:
                 break
             time.sleep(self.period)
         self._stale_at_start = fresh_since is None  # reported in the start event
+        self._warm_reading = reading  # the shapes the log's rows are made for
         if fresh_since is not None:
             self.watchdog.derive_age_bounds(ages, AGE_MARGIN)
         # the first calls after the compile still fill caches: the last half is the step
@@ -334,29 +321,35 @@ class RealTimeLoop:
         t_read = time.perf_counter()
         for stamp, text in self.robot.events():
             self._event(stamp, "fault", "", text)
-        trips = self.watchdog.check(t_read, reading)
+        # the step first, where it may run: its call computes the reading's numeric checks
+        # too; its command is dropped below if any rule trips
+        controller_command = info = None
+        ran = reset = False
+        if self.supervisor.running and reading is not None:
+            controller_command, info, reset = self._step(reading, t_read)
+            ran = True
+        checks = info.get_slice("reading_checks") if ran else None
+        trips = self.watchdog.check(t_read, reading, checks)
         if self._reset_requested.is_set():
             self._reset_requested.clear()
             events = self.supervisor.reset(t_read, trips)
             self.summary.resets += sum(kind == "reset" for _, kind, _, _ in events)
             self._events(events)
-        ran = reset = False
-        controller_command = None
+            if self.supervisor.running and not ran and not trips and reading is not None:
+                controller_command, info, reset = self._step(reading, t_read)  # reset just now
+                ran = True
         limited = False
-        info = {}
-        if self.supervisor.running and not trips and reading is None:
+        if trips:  # the step's command, if it ran, is not sent
+            controller_command = info = None
+            ran = reset = False
+        elif self.supervisor.running and reading is None:
             controller_command = self._last_sent  # a read failed: hold until comm-loss trips
-        elif self.supervisor.running and not trips:
-            obs = backend_lib.observation(reading, t_read - self._t0)
-            reset = self.supervisor.take_restart()
-            controller_command, info = self.backend.step(obs, self.period, reset)
-            ran = True
+        elif ran:
             finite = bool(np.isfinite(controller_command.vector()).all())
             self.watchdog.note_controller(
-                bool(info.get("fault", 0)) or not finite,
-                t_read,
-                float(info.get("oscillation_index", 0.0)),
-            )
+                bool(info.scalar("fault", 0.0)) or not finite, t_read,
+                info.scalar("oscillation_index", 0.0),
+            )  # fmt: skip
             if not finite:
                 trips = [("controller-fault", "non-finite command from the controller")]
         t_control = time.perf_counter()
@@ -364,7 +357,7 @@ class RealTimeLoop:
             self._trip(t_control, trips)
         if self.supervisor.running:
             # the step's own speeds where it ran (one call a cycle); a held command's anew
-            speeds = info.get("point_speeds") if ran else None
+            speeds = info.get_slice("point_speeds") if ran else None
             command, limited = self.guard(controller_command, reading or self._last_reading,
                                           speeds)  # fmt: skip
             self.summary.speed_limited += limited
@@ -391,9 +384,19 @@ class RealTimeLoop:
         self.summary.work.append(t_sent - wake)
         self.summary.lateness.append(wake - due)
         if self.log is not None:
-            self._log(CycleRecord(k, due, reading, command, controller_command, info, ran, reset,
-                                  limited, wake, t_read, t_control, t_sent, missed))  # fmt: skip
+            self._log(cycle_record.CycleRecord(
+                k, due, reading, command, controller_command, info, ran, reset, limited,
+                self.supervisor.mode, wake, t_read, t_control, t_sent, missed))  # fmt: skip
         return missed
+
+    def _step(self, reading: Reading, t_read: float):
+        """(command, info, whether it restarted the controller) of one controller step."""
+        obs = backend_lib.observation(reading, t_read - self._t0)
+        reset = self.supervisor.take_restart()
+        command, info = self.backend.step(obs, self.period, reset)
+        if isinstance(info, dict):  # a backend of one's own
+            info = backend_lib.StepInfo.of(info)
+        return command, info, reset
 
     def _trip(self, now: float, trips) -> None:
         stopped_now, logged = self.supervisor.trip(now, trips, self._last_sent)
@@ -441,34 +444,26 @@ class RealTimeLoop:
                            {"kind": kind, "rule": rule, "detail": detail,
                             "time": stamp - self._t0})  # fmt: skip
 
-    def _log(self, r: CycleRecord) -> None:
-        t = self._time_ns(r.due)
-        reading = r.reading
-        if reading is not None:
-            self.log.write("/jaxwbc/observation", t, {
-                "step": r.step, "time": r.read - self._t0, "dt": self.period, "reset": r.reset,
-                "wrench": reading.wrench, "base_pose": reading.base_pose, "q_arm": reading.q_arm,
-                "obstacles": reading.obstacles,
-                "obstacle_velocities": reading.obstacle_velocities,
-                "obstacle_mask": reading.obstacle_mask,
-                "ages": {s: r.read - v for s, v in reading.stamps.items()}
-                | {"command": r.read - reading.command_stamp},
-            })  # fmt: skip
-        self.log.write("/jaxwbc/command", t, {
-            "step": r.step, "wheel_speeds": r.command.wheel_speeds,
-            "joint_speeds": r.command.joint_speeds,
-        })  # fmt: skip
-        message = {"step": r.step, "mode": self.supervisor.mode, "ran": r.ran, "reset": r.reset,
-                   "speed_limited": r.limited}  # fmt: skip
-        if r.controller_command is not None:
-            message["controller_command"] = {
-                "wheel_speeds": r.controller_command.wheel_speeds,
-                "joint_speeds": r.controller_command.joint_speeds,
-            }
-            message |= {k_: np.asarray(v) for k_, v in r.info.items()}
-        self.log.write("/jaxwbc/info", t, message)
-        self.log.write("/jaxwbc/timing", t, {
-            "step": r.step, "lateness": r.wake - r.due, "read": r.read - r.wake,
-            "control": r.controlled - r.read, "send": r.sent - r.controlled,
-            "work": r.sent - r.wake, "missed": r.missed,
-        })  # fmt: skip
+    def _start_rows(self) -> None:
+        """The log's format of a cycle, from the warm-up's reading and info, where the
+        log takes rows of its own (`LogProcess`; else each cycle's messages are written)."""
+        if self.log is None or not hasattr(self.log, "register") or self._warm_reading is None:
+            return
+        info = self._warm_info
+        if isinstance(info, dict):
+            info = None  # a backend of one's own: its infos are new objects every step
+        self._format = cycle_record.CycleFormat(
+            self._warm_reading, None if info is None else info.fields,
+            0 if info is None else info.vector.size, self._clock)  # fmt: skip
+        self._row_kind = self.log.register(self._format)
+
+    def _log(self, r: cycle_record.CycleRecord) -> None:
+        if self._row_kind is not None:
+            row = self.log.claim()
+            if row is None:  # the ring is full: counted as dropped
+                return
+            if self._format.fill(row, r):
+                self.log.publish(self._row_kind, 0)
+                return
+        for topic, t, message in cycle_record.cycle_messages(r, self._clock):
+            self.log.write(topic, t, message)

@@ -204,7 +204,10 @@ class Watchdog:
         index = bisect.bisect_right(self._sent, stamp)  # send times only increase
         return self._sent[index - 1] if index else -math.inf
 
-    def check(self, now: float, reading: Reading | None) -> list[tuple[str, str]]:
+    def check(self, now: float, reading: Reading | None, checks=None) -> list[tuple[str, str]]:
+        """The rules that trip now. `checks`: the reading's (finite 1/0, |force|,
+        |torque|), where the controller's compiled step computed them on this reading
+        (`control.live.reading_checks`); else computed here."""
         c = self.config
         trips = []
         for what, failing, since in (
@@ -232,11 +235,15 @@ class Watchdog:
             elif age < -self._period:  # a stamp on another clock would never look stale
                 trips.append((f"stale-{sensor}", f"{sensor} stamped {_ms(-age)} in the future: "
                               "not time.perf_counter()"))  # fmt: skip
-        if not reading.finite():
+        if checks is None:
+            finite = reading.finite()
+            force = float(np.linalg.norm(reading.wrench[:3]))
+            torque = float(np.linalg.norm(reading.wrench[3:]))
+        else:
+            finite, force, torque = checks[0] == 1.0, float(checks[1]), float(checks[2])
+        if not finite:
             trips.append(("non-finite", "a reading is NaN or infinite"))
             return trips
-        force = float(np.linalg.norm(reading.wrench[:3]))
-        torque = float(np.linalg.norm(reading.wrench[3:]))
         if force > c.force_limit or torque > c.torque_limit:
             trips.append(("wrench-limit", f"|F| = {force:.1f} N (limit {c.force_limit:g}), "
                           f"|tau| = {torque:.1f} N m (limit {c.torque_limit:g})"))  # fmt: skip

@@ -30,7 +30,9 @@ that a 500 Hz loop moves three arrays per step, not dozens.
   group: see `jaxwbc.params_file`);
 - `output`: the command (wheel speeds, joint speeds), every `Info` field, and
   `guard.point_speeds`, the command's tool-point and far-end speeds (m/s) at the
-  observation's pose, which `jaxwbc run`'s speed guard bounds.
+  observation's pose, which `jaxwbc run`'s speed guard bounds, and
+  `guard.reading_checks` (whether every sensor value is finite, the force's and the
+  torque's norms), which its watchdog's numeric rules read.
 
 Every vector has the artifact's dtype; the header's entries (name, offset, shape,
 kind, unit, frame) say where each named array lies. With reset = 1 the function ignores
@@ -58,7 +60,7 @@ import numpy as np
 
 from jaxwbc import __version__, files, params_file
 from jaxwbc.control import controller as ctl
-from jaxwbc.control.live import command_point_speeds, in_line
+from jaxwbc.control.live import command_point_speeds, in_line, reading_checks
 from jaxwbc.control.robot import N_JOINTS, N_WHEELS, Robot
 from jaxwbc.errors import ArtifactError, ConfigError
 from jaxwbc.export.packing import flatten, layout, pack, unflatten, unpack
@@ -81,6 +83,7 @@ _COMMAND_DOC = {
     "wheel_speeds": ("rad/s", "left, right drive wheel"),
     "joint_speeds": ("rad/s", "UR10e joint space"),
     "point_speeds": ("m/s", "tool point, plank far end: the command at the observation's pose"),
+    "reading_checks": ("1, N, N m", "every sensor value finite (1/0), |force|, |torque|"),
 }
 _INFO_DOC = {
     "h_safety": ("m^2", "plank-obstacle barrier per obstacle slot"),
@@ -155,6 +158,7 @@ def build_function(params: ctl.Params, robot: Robot, variant: str, max_obstacles
         command, new_state, info = ctl.step(p, robot, state, obs, named["dt"])
         output = flatten("command", command) | flatten("info", info)
         output["guard.point_speeds"] = command_point_speeds(robot, obs, command)
+        output["guard.reading_checks"] = reading_checks(obs)
         return pack(flatten("state", new_state), dtype), pack(output, dtype)
 
     zero = ctl.Command(jnp.zeros(N_WHEELS, dtype), jnp.zeros(N_JOINTS, dtype))
@@ -162,7 +166,10 @@ def build_function(params: ctl.Params, robot: Robot, variant: str, max_obstacles
         lambda: (
             flatten("command", zero)
             | flatten("info", ctl.step(params, robot, state_template, obs_template, 0.002)[2])
-            | {"guard.point_speeds": command_point_speeds(robot, obs_template, zero)}
+            | {
+                "guard.point_speeds": command_point_speeds(robot, obs_template, zero),
+                "guard.reading_checks": reading_checks(obs_template),
+            }
         )
     )
     layouts["output"] = layout(output_named, {**_COMMAND_DOC, **_INFO_DOC})
