@@ -127,6 +127,7 @@ class CycleFormat:
         self.spans = spans
         self.size = at
         self._reading_spans = tuple(spans[name] for name in _ARRAYS)
+        self._stamps = spans["stamps"].start
 
     def fill(self, row: np.ndarray, r: CycleRecord) -> bool:
         """Write `r` into `row` (`self.size` values); False where `r` does not fit this
@@ -139,17 +140,20 @@ class CycleFormat:
                     r.controller_command is not None, info is not None)  # fmt: skip
         reading = r.reading
         if reading is not None:
-            arrays = (reading.wrench, reading.base_pose, reading.q_arm, reading.obstacles,
-                      reading.obstacle_velocities, reading.obstacle_mask)  # fmt: skip
-            for array, span, shape, dtype in zip(arrays, self._reading_spans, self.shapes,
-                                                 self.dtypes, strict=True):  # fmt: skip
-                if array.shape != shape or array.dtype != dtype:
-                    return False
-                row[span] = array.reshape(-1)
             stamps = reading.stamps
             if len(stamps) != len(self.sensors):
                 return False
-            at = self.spans["stamps"].start
+            wrench, pose, joints, obstacles, velocities, mask = self._reading_spans
+            try:  # a reading of other sizes does not fit (a float32 one does, exactly)
+                row[wrench] = reading.wrench
+                row[pose] = reading.base_pose
+                row[joints] = reading.q_arm
+                row[obstacles] = reading.obstacles.reshape(-1)
+                row[velocities] = reading.obstacle_velocities.reshape(-1)
+                row[mask] = reading.obstacle_mask
+            except ValueError:
+                return False
+            at = self._stamps
             for k, sensor in enumerate(self.sensors):
                 row[at + k] = stamps[sensor]
             row[at + len(self.sensors)] = reading.command_stamp

@@ -94,6 +94,7 @@ class Guard:
     def __init__(self, profile: SpeedProfile, params, geometry):
         self.profile, self.geometry = profile, geometry
         self.drive_limits = profile.limits(params, geometry)
+        self._point_limits = (profile.tool_speed, profile.end_speed)
         self._cartesian = profile.tool_speed is not None or profile.end_speed is not None
         # host floats, once: float() of a jax scalar costs ~4 us on every cycle
         self._wheels = float(geometry.wheel_radius), float(geometry.wheel_separation)
@@ -105,17 +106,16 @@ class Guard:
         command's (tool, far end) speeds at the reading's pose, where the controller's
         compiled step computed them with the command; else computed here."""
         u = command.vector()
-        ratio = float(np.max(np.abs(u) / self.drive_limits))
+        ratio = float((np.abs(u) / self.drive_limits).max())
         if self.profile.yaw_rate is not None:
-            _, yaw = unicycle_from_wheels(*self._wheels, u[0], u[1])
+            _, yaw = unicycle_from_wheels(*self._wheels, float(u[0]), float(u[1]))
             ratio = max(ratio, abs(yaw) / self.profile.yaw_rate)
         if self._cartesian and (reading is not None or speeds is not None):
             if speeds is None:
                 speeds = self._point_speeds(reading.base_pose, reading.q_arm, u)
-            tool, end = np.asarray(speeds)
-            for speed, limit in ((tool, self.profile.tool_speed), (end, self.profile.end_speed)):
+            for speed, limit in zip(np.asarray(speeds).tolist(), self._point_limits, strict=True):
                 if limit is not None:
-                    ratio = max(ratio, float(speed) / limit)
+                    ratio = max(ratio, speed / limit)
         return ratio
 
     def __call__(self, command: RobotCommand, reading, speeds=None) -> tuple[RobotCommand, bool]:
