@@ -19,6 +19,10 @@ through a ring of fixed-size rows in shared memory:
   same numbers), and writes it with `McapLog`: chunking, the flush every 0.5 s of log
   time and the fsync thread are `McapLog`'s.
 
+A caller with a message shape of its own may `register` a codec for it and then write
+rows itself (`claim`, fill, `publish`): the loop writes a cycle's four messages as one
+row so (`deploy.cycle_record`), a few slice copies instead of four messages to walk.
+
 A ring that is full (the writer fell more than `capacity` rows behind) drops the new
 row and counts it: the loop never waits for the log (nor for a writer that died: its
 messages are counted as dropped, and `close` raises `FileError`). The row is published

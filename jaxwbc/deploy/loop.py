@@ -14,11 +14,19 @@ which and the loop runs in the normal mode. All are undone when the run ends.
 One cycle:
 
     reading = robot.read()              (CommunicationError: no reading this cycle)
-    trips = watchdog.check(now, reading)
-    running: command = speed_profile.guard(controller.step(obs, dt, reset))
-    ramping / latched: command = SafeStop's ramp, then zeros
+    running: command, info = controller.step(obs, dt, reset)
+    trips = watchdog.check(now, reading, info's reading checks)
+    running, no trip: command = speed_profile.guard(command, info's point speeds)
+    a trip, ramping / latched: the step's command is dropped; SafeStop's ramp, then zeros
     robot.send(command)
-    log the cycle's `CycleRecord` (one ring row: `deploy.cycle_record`) and events
+    the cycle's `CycleRecord` to the log, as one ring row (`deploy.cycle_record`)
+
+The step runs before the watchdog decides, because its one compiled call also computes
+the reading's numeric checks (finite, the wrench's norms: `control.live.reading_checks`)
+and the command's point speeds; a command is still sent only from a cycle where no rule
+tripped. A step that ran on a cycle that trips is dropped, not
+logged as run: the trip restarts the controller from rest at its next step, so neither
+the controller's state nor `jaxwbc replay` keeps anything of it.
 
 `dt` given to the controller is the nominal period, not the measured one: the
 controller's discretisation is fixed, and timing trouble is the deadline rule's job. A
