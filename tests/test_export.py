@@ -182,10 +182,12 @@ text = loaded._call.lower(*args).compile().as_text()
 entry = text[text.index("ENTRY"):].split("\\n}")[0].splitlines()[1:]
 plumbing = ("parameter(", "constant(", "tuple(", "get-tuple-element(", "bitcast(", "copy(")
 kernels = [line for line in entry if not any(p in line for p in plumbing)]
+thunks = [line for line in entry if not any(p in line for p in plumbing[:-1])]  # copies run
 whiles = sum(" while(" in k for k in kernels)
 in_line = sum(" call(" in k for k in kernels)
 custom = text.count("custom-call(")
-print(json.dumps({"kernels": len(kernels), "whiles": whiles, "in_line_calls": in_line,
+print(json.dumps({"kernels": len(kernels), "thunks": len(thunks), "whiles": whiles,
+                  "in_line_calls": in_line,
                   "custom_calls": custom, "in_line": runtime.in_line_enabled()}))
 """
 
@@ -203,6 +205,10 @@ def test_the_step_compiles_to_one_in_line_loop(artifacts):
     # XLA:CPU hoists a loop it runs in-line into one call; the rest is a few set-up fusions
     assert compiled["whiles"] == 0 and compiled["in_line_calls"] == 1, compiled
     assert compiled["kernels"] <= 25, compiled
+    # XLA:CPU's thunk executor runs at most 8 thunks in the calling thread and hands a
+    # longer sequence to its thread pool: a computed constant (jnp.eye, jnp.arange) that
+    # XLA hoists out of the loop adds one (measured: 16 of them cost the step 79 -> 47 us)
+    assert compiled["thunks"] <= 8, compiled
     assert compiled["custom_calls"] == 0, compiled  # LAPACK calls split the kernel
 
 

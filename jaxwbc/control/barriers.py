@@ -228,10 +228,8 @@ def joint_limits(params: BarrierParams, q_arm: jax.Array) -> Rows:
     """
     h_lo = q_arm - params.joint_position_min
     h_hi = params.joint_position_max - q_arm
-    normal = jnp.concatenate(
-        [jnp.zeros((N_JOINTS, N_WHEELS), q_arm.dtype), jnp.eye(N_JOINTS, dtype=q_arm.dtype)],
-        axis=1,
-    )
+    # a numpy constant: a computed one is hoisted out of the step's in-line kernel
+    normal = jnp.asarray(np.eye(N_JOINTS, N_WHEELS + N_JOINTS, N_WHEELS, dtype=q_arm.dtype))
     return Rows(
         normal=normal,
         lower=-params.gain_joint_limits * h_lo,

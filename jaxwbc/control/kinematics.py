@@ -24,6 +24,7 @@ from typing import NamedTuple
 
 import jax
 import jax.numpy as jnp
+import numpy as np
 
 from jaxwbc.control.linalg import mm
 from jaxwbc.control.robot import Robot
@@ -72,7 +73,7 @@ def _dh(theta: jax.Array, d: jax.Array, a: jax.Array, alpha: jax.Array) -> jax.A
 def arm_frames(robot: Robot, q_arm: jax.Array) -> jax.Array:
     """(7, 4, 4) DH frames 0..6 of the arm in the arm base frame (frame 0 is identity)."""
     links = jax.vmap(_dh)(q_arm, robot.dh_d, robot.dh_a, robot.dh_alpha)
-    frames = [jnp.eye(4, dtype=links.dtype)]
+    frames = [jnp.asarray(np.eye(4, dtype=links.dtype))]
     for link in links:
         frames.append(mm(frames[-1], link))
     return jnp.stack(frames)
@@ -158,9 +159,21 @@ def transport_map(p_world_from: jax.Array, p_world_to: jax.Array) -> jax.Array:
     choice of b drops out of J_m qdot (the tests check both).
     """
     offset = p_world_to - p_world_from
-    H = jnp.zeros((6, 6), dtype=offset.dtype)
-    H = H.at[0, 0].set(1.0).at[1, 1].set(1.0).at[5, 5].set(1.0)
-    return H.at[0, 5].set(-offset[1]).at[1, 5].set(offset[0])
+    dtype = offset.dtype
+    # numpy constants, not .at[].set: a scatter's indices are computed at run time,
+    # outside the step's one in-line kernel (`live.in_line`)
+    return (
+        jnp.asarray(_H_IDENTITY.astype(dtype))
+        - offset[1] * jnp.asarray(_H_X_FROM_YAW.astype(dtype))
+        + offset[0] * jnp.asarray(_H_Y_FROM_YAW.astype(dtype))
+    )
+
+
+_H_IDENTITY = np.diag([1.0, 1.0, 0.0, 0.0, 0.0, 1.0])  # v_x, v_y, w_z carried over
+_H_X_FROM_YAW = np.zeros((6, 6))
+_H_X_FROM_YAW[0, 5] = 1.0
+_H_Y_FROM_YAW = np.zeros((6, 6))
+_H_Y_FROM_YAW[1, 5] = 1.0
 
 
 class WholeBody(NamedTuple):
@@ -279,7 +292,7 @@ def smallest_eigenvalue(G: jax.Array, shift: jax.Array, iterations: int = 4) -> 
     J_m (lambda_1 ~ 0, lambda_2 ~ 0.1, shift = threshold^2) by about 40 per iteration.
     """
     m = G.shape[0]
-    L = _cholesky(G + shift * jnp.eye(m, dtype=G.dtype))
+    L = _cholesky(G + shift * jnp.asarray(np.eye(m, dtype=G.dtype)))
     x = jnp.ones((m,), G.dtype)
     for _ in range(iterations):
         x = _cholesky_solve(L, x)
@@ -291,7 +304,7 @@ def rotation_vector(R: jax.Array) -> jax.Array:
     """(3,) the axis-angle vector of a rotation matrix (angles below pi), smooth at 0."""
     w = 0.5 * jnp.stack([R[2, 1] - R[1, 2], R[0, 2] - R[2, 0], R[1, 0] - R[0, 1]])
     sin = jnp.sqrt(jnp.sum(w * w) + jnp.finfo(w.dtype).tiny)
-    cos = 0.5 * (jnp.trace(R) - 1.0)
+    cos = 0.5 * (R[0, 0] + R[1, 1] + R[2, 2] - 1.0)
     angle = jnp.arctan2(sin, cos)
     return w * jnp.where(sin > 1e-6, angle / sin, 1.0 + angle * angle / 6)
 
@@ -320,7 +333,7 @@ def damped_pinv(J: jax.Array, threshold: float | jax.Array = PINV_THRESHOLD) -> 
     threshold_sq = jnp.asarray(threshold, gram.dtype) ** 2
     sigma_min_sq = smallest_eigenvalue(jax.lax.stop_gradient(gram), threshold_sq)
     damping = jax.lax.stop_gradient(jnp.maximum(threshold_sq - sigma_min_sq, 0.0))
-    regularised = gram + damping * jnp.eye(gram.shape[0], dtype=gram.dtype)
+    regularised = gram + damping * jnp.asarray(np.eye(gram.shape[0], dtype=gram.dtype))
     return _cholesky_solve(_cholesky(regularised), J).T
 
 

@@ -20,6 +20,7 @@ from typing import NamedTuple
 
 import jax
 import jax.numpy as jnp
+import numpy as np
 
 from jaxwbc.control import kinematics, linalg, qp
 from jaxwbc.control.barriers import Rows
@@ -107,7 +108,7 @@ def assemble(
     inf = jnp.asarray(jnp.inf, dtype)
     A = jnp.concatenate(
         [
-            jnp.concatenate([rows.normal, jnp.eye(k, dtype=dtype)], axis=1),
+            jnp.concatenate([rows.normal, jnp.asarray(np.eye(k, dtype=dtype))], axis=1),
             jnp.concatenate([tank_normal, jnp.zeros((k,), dtype)])[None, :],
         ]
     )

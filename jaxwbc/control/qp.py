@@ -519,8 +519,8 @@ def _warm_state(rows: _Rows, z0, nb, act0, dep_tol):
     )
     # Slotted, the active general rows fill the first slots in row order; else slot = row.
     on_g = act0[:m] != 0
-    rank = jnp.cumsum(on_g) - 1 if K < m else jnp.arange(m)
-    onehot = on_g[:, None] & (rank[:, None] == jnp.arange(K)[None, :])  # (m, K)
+    rank = jnp.cumsum(on_g) - 1 if K < m else np.arange(m)  # numpy: a constant mask
+    onehot = on_g[:, None] & (rank[:, None] == np.arange(K)[None, :])  # (m, K)
     occ = jnp.any(onehot, axis=0)
     srow = jnp.where(occ, jnp.argmax(onehot, axis=0), -1).astype(jnp.int32)
     N_s = jnp.where(occ[:, None], C[jnp.clip(srow, 0, m - 1)], 0.0)
@@ -530,7 +530,7 @@ def _warm_state(rows: _Rows, z0, nb, act0, dep_tol):
     N_free = N_s * (1.0 - fix)[None, :] if nb else N_s
     occ_f = occ.astype(dtype)
     mask = occ_f[:, None] * occ_f[None, :]
-    G = (N_free @ N_free.T) * mask + jnp.diag(1.0 - occ_f)
+    G = (N_free @ N_free.T) * mask + np.eye(K, dtype=dtype) * (1.0 - occ_f)[:, None]
     # unrolled, not LAPACK: no custom call in the step (`linalg`)
     L = linalg.cholesky(G)
     L_inv = linalg.lower_triangular_inverse(L)
@@ -540,7 +540,7 @@ def _warm_state(rows: _Rows, z0, nb, act0, dep_tol):
     else:
         warm = cold._replace(M=M, act=act0)
     st = _refine(rows, z0, st=warm, nb=nb, steps=2)
-    pivots = jnp.diagonal(L) ** 2
+    pivots = jnp.sum(L * np.eye(K, dtype=dtype), axis=1) ** 2  # no index arrays
     norm_s = _slot_gather(rows.norm[:m], srow, 1.0)
     n_active = jnp.sum(act0 != 0)
     ok = (
