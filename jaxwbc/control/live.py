@@ -19,7 +19,6 @@ from jax import lax
 
 from jaxwbc.control import qp
 from jaxwbc.control.controller import Command, Info, Observation, Params, State, init, step
-from jaxwbc.control.kinematics import point_speeds
 from jaxwbc.control.robot import Robot
 from jaxwbc.errors import ConfigError
 
@@ -56,12 +55,16 @@ def in_line(function, sizes, dtype):
     return wrapped
 
 
-def command_point_speeds(robot: Robot, obs: Observation, command: Command) -> jax.Array:
-    """(2,) m/s: `command`'s tool-point and far-end speeds at `obs`'s pose, computed in
-    the step's own call (the artifact's and `Controller`'s), where they share its
-    kinematics: what a speed guard bounds."""
-    qdot = jnp.concatenate([command.wheel_speeds, command.joint_speeds])
-    return point_speeds(robot, obs.base_pose, obs.q_arm, qdot)
+def command_point_speeds(robot: Robot, new_state: State) -> jax.Array:
+    """(2,) m/s: the step's command's tool-point and far-end speeds, what a speed guard
+    bounds, computed in the step's own call (the artifact's and `Controller`'s) from
+    the twist it commands (`State.twist`: J qdot at the observation's pose) and the
+    tool's rotation there: v_end = v_tool + w x (R p_end). The step's own kinematics,
+    not a second `kinematics.whole_body` (that cost ~6 us of the step's kernel)."""
+    twist = new_state.twist
+    offset = new_state.tool_rotation @ (robot.plank_length * robot.plank_axis_tool)
+    v_end = twist[:3] + jnp.cross(twist[3:], offset)
+    return jnp.stack([jnp.linalg.norm(twist[:3]), jnp.linalg.norm(v_end)])
 
 
 def reading_checks(obs: Observation) -> jax.Array:
@@ -154,7 +157,7 @@ class Controller:
     @property
     def point_speeds(self) -> np.ndarray | None:
         """(2,) m/s: the last command's tool-point and far-end speeds at its observation's
-        pose (`kinematics.point_speeds`, computed in the step's own call): what a speed
+        pose (`command_point_speeds`, computed in the step's own call): what a speed
         guard bounds."""
         if self._output is None:
             return None
@@ -203,7 +206,7 @@ class Controller:
         def packed(obs_vector, state_vector):
             now = observations.unpack(obs_vector)
             command, new_state, info = step(params, robot, states.unpack(state_vector), now, dt)
-            speeds = command_point_speeds(robot, now, command)
+            speeds = command_point_speeds(robot, new_state)
             checks = reading_checks(now)
             return states.pack_traced(new_state), outputs.pack_traced((command, info, speeds,
                                                                        checks))  # fmt: skip

@@ -157,7 +157,7 @@ def build_function(params: ctl.Params, robot: Robot, variant: str, max_obstacles
         state = jax.tree.map(lambda a, b: jnp.where(named["reset"], a, b), fresh, given)
         command, new_state, info = ctl.step(p, robot, state, obs, named["dt"])
         output = flatten("command", command) | flatten("info", info)
-        output["guard.point_speeds"] = command_point_speeds(robot, obs, command)
+        output["guard.point_speeds"] = command_point_speeds(robot, new_state)
         output["guard.reading_checks"] = reading_checks(obs)
         return pack(flatten("state", new_state), dtype), pack(output, dtype)
 
@@ -167,7 +167,7 @@ def build_function(params: ctl.Params, robot: Robot, variant: str, max_obstacles
             flatten("command", zero)
             | flatten("info", ctl.step(params, robot, state_template, obs_template, 0.002)[2])
             | {
-                "guard.point_speeds": command_point_speeds(robot, obs_template, zero),
+                "guard.point_speeds": command_point_speeds(robot, state_template),
                 "guard.reading_checks": reading_checks(obs_template),
             }
         )
