@@ -33,8 +33,9 @@ class LoadedController:
         self._call = jax.jit(exported.call)
         # where each field lies, once: a 500 Hz loop packs and unpacks every step
         self._slots = {name: slots(layout) for name, layout in self.layouts.items()}
-        self._input_fields = [(name.removeprefix("obs."), where)
-                              for name, where, *_ in self._slots["input"]]  # fmt: skip
+        fields = {name.removeprefix("obs."): where for name, where, *_ in self._slots["input"]}
+        self._reset_at, self._dt_at = fields.pop("reset").start, fields.pop("dt").start
+        self._observed_fields = list(fields.items())
 
     def zero_state(self) -> np.ndarray:
         """A state vector of the right size (use with reset = True on the first call)."""
@@ -46,9 +47,11 @@ class LoadedController:
         vector of the input's size and dtype) where given: a loop that calls every
         period reuses one."""
         vector = np.zeros(self.layouts["input"]["size"], self.dtype) if out is None else out
-        given = {"reset": reset, "dt": dt}
-        for field, where in self._input_fields:
-            vector[where] = np.ravel(given[field] if field in given else getattr(obs, field))
+        vector[self._reset_at] = reset
+        vector[self._dt_at] = dt
+        for field, where in self._observed_fields:
+            value = getattr(obs, field)
+            vector[where] = value.reshape(-1) if type(value) is np.ndarray else np.ravel(value)
         return vector
 
     def params_vector(self, params: ctl.Params | None = None) -> np.ndarray:
