@@ -207,7 +207,7 @@ def test_the_step_compiles_to_one_in_line_loop(artifacts):
     assert compiled["kernels"] <= 25, compiled
     # XLA:CPU's thunk executor runs at most 8 thunks in the calling thread and hands a
     # longer sequence to its thread pool: a computed constant (jnp.eye, jnp.arange) that
-    # XLA hoists out of the loop adds one (measured: 16 of them cost the step 79 -> 47 us)
+    # XLA hoists out of the loop adds one (measured: 12 of them cost the step 79 -> 47 us)
     assert compiled["thunks"] <= 8, compiled
     assert compiled["custom_calls"] == 0, compiled  # LAPACK calls split the kernel
 
