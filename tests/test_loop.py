@@ -221,6 +221,17 @@ def test_a_default_run_on_the_simulated_robot_runs_the_controller_every_cycle(
     assert logged <= printed <= logged + 1 + int(0.05 * 500), (logged, printed)
 
 
+def _simulated_reading():
+    """A reading of the simulated robot (shuttle, seed 2) 0.2 s after its start."""
+    robot = SimRobot("shuttle", seed=2)
+    robot.start()
+    try:
+        time.sleep(0.2)
+        return robot.read()
+    finally:
+        robot.close()
+
+
 def test_the_step_computes_the_guards_speeds_in_its_own_call(live, exported_artifact):
     """The artifact's and the live controller's outputs carry the command's tool and
     far-end speeds at the observation's pose (so the speed guard needs no call of its
@@ -230,13 +241,7 @@ def test_the_step_computes_the_guards_speeds_in_its_own_call(live, exported_arti
     from jaxwbc.deploy.backend import observation
 
     artifact = ArtifactBackend(exported_artifact)
-    robot = SimRobot("shuttle", seed=2)
-    robot.start()
-    try:
-        time.sleep(0.2)
-        reading = robot.read()
-    finally:
-        robot.close()
+    reading = _simulated_reading()
     reading = dataclasses.replace(reading, wrench=np.array([20.0, 8.0, 0.0, 0.0, 0.0, 0.0]))
     obs = observation(reading, 0.0)  # a pull: the command moves
     guard = speed_profile.Guard(speed_profile.PROFILES["collaborative"], live.params, live.geometry)
@@ -264,13 +269,7 @@ def test_the_steps_reading_checks_trip_as_the_watchdogs_own(live, exported_artif
     from jaxwbc.deploy.watchdog import Watchdog, WatchdogConfig
 
     artifact = ArtifactBackend(exported_artifact)
-    robot = SimRobot("shuttle", seed=2)
-    robot.start()
-    try:
-        time.sleep(0.2)
-        base = robot.read()
-    finally:
-        robot.close()
+    base = _simulated_reading()
     rng = np.random.default_rng(3)
     readings = []
     for k in range(12):

@@ -19,6 +19,7 @@ from jax import lax
 
 from jaxwbc.control import qp
 from jaxwbc.control.controller import Command, Info, Observation, Params, State, init, step
+from jaxwbc.control.pytree import kind_of
 from jaxwbc.control.robot import Robot
 from jaxwbc.errors import ConfigError
 
@@ -215,12 +216,6 @@ class Controller:
         names = [*Command._fields, *Info._fields, "point_speeds", "reading_checks"]
         spans = zip(names, outputs.offsets[:-1], outputs.offsets[1:], outputs.shapes,
                     outputs.dtypes, strict=True)  # fmt: skip
-        fields = [(name, slice(int(a), int(b)), tuple(shape), _kind(dtype), dtype.str)
+        fields = [(name, slice(int(a), int(b)), tuple(shape), kind_of(dtype), dtype.str)
                   for name, a, b, shape, dtype in spans if name not in Command._fields]  # fmt: skip
         return observations, states, outputs, compiled, (fields, {f[0]: f for f in fields})
-
-
-def _kind(dtype: np.dtype) -> str:
-    if dtype == np.bool_:
-        return "bool"
-    return "int" if np.issubdtype(dtype, np.integer) else "float"

@@ -17,3 +17,12 @@ def static_field(default=None):
 def as_dtype(value, dtype) -> jax.Array:
     """`value` as an array of `dtype`, read through float64 so no precision is lost first."""
     return jnp.asarray(np.asarray(value, dtype=np.float64), dtype=dtype)
+
+
+def kind_of(dtype) -> str:
+    """A leaf's kind in a packed vector's layout: "bool", "int" or "float" (ints and
+    bools travel in it as exact floats)."""
+    dtype = np.dtype(dtype)
+    if dtype == np.bool_:
+        return "bool"
+    return "int" if np.issubdtype(dtype, np.integer) else "float"

@@ -18,6 +18,7 @@ import numpy as np
 from jaxwbc import params_file
 from jaxwbc.control import controller as ctl
 from jaxwbc.control.live import Controller
+from jaxwbc.control.pytree import kind_of
 from jaxwbc.control.robot import Robot
 from jaxwbc.deploy.interface import RobotCommand
 from jaxwbc.export.loader import load
@@ -61,18 +62,14 @@ class StepInfo:
         named = {name: np.asarray(value) for name, value in arrays.items()}
         fields, at = [], 0
         for name, value in named.items():
-            kind = ("bool" if value.dtype == np.bool_ else
-                    "int" if np.issubdtype(value.dtype, np.integer) else "float")  # fmt: skip
-            fields.append((name, slice(at, at + value.size), value.shape, kind, value.dtype.str))
+            fields.append((name, slice(at, at + value.size), value.shape, kind_of(value.dtype),
+                           value.dtype.str))  # fmt: skip
             at += value.size
         vector = np.concatenate([value.reshape(-1) for value in named.values()] or [np.zeros(0)])
         return cls(vector.astype(np.float64), fields, where_of(fields))
 
     def __getitem__(self, name: str) -> np.ndarray:
         return self.arrays_of([self._where[name]])[name]
-
-    def get(self, name: str, default=None):
-        return self[name] if name in self._where else default
 
     def get_slice(self, name: str) -> np.ndarray | None:
         """The field's values as a flat float view of the vector (None where absent):
@@ -84,12 +81,6 @@ class StepInfo:
         """A one-value field as a float (`default` where absent)."""
         slot = self._where.get(name)
         return default if slot is None else float(self.vector[slot[1].start])
-
-    def __contains__(self, name: str) -> bool:
-        return name in self._where
-
-    def keys(self):
-        return [name for name, *_ in self.fields]
 
     def items(self):
         return self.arrays_of(self.fields).items()

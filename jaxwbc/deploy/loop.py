@@ -147,7 +147,6 @@ class RealTimeLoop:
         self.startup_warning: str | None = None
         self.on_start = lambda: None  # called after the warm-up, before the clock starts
         self._t0: float | None = None
-        self._wall0 = time.time_ns()
         self._last_sent = RobotCommand.zero()
         self._warm_info = self._warm_reading = None  # the log's format is made from them
         self._format: cycle_record.CycleFormat | None = None  # the log's rows, once started
@@ -195,8 +194,7 @@ class RealTimeLoop:
 
     def _loop(self, duration: float | None, compiled: float) -> None:
         self._t0 = time.perf_counter()
-        self._wall0 = time.time_ns()
-        self._clock = cycle_record.Clock(self._t0, self._wall0, self.period)
+        self._clock = cycle_record.Clock(self._t0, time.time_ns(), self.period)
         self._start_rows()
         self.watchdog.start(self._t0)
         ages = self.watchdog.age_bounds().items()
@@ -439,16 +437,13 @@ class RealTimeLoop:
 
     # --- logging ----------------------------------------------------------------------
 
-    def _time_ns(self, stamp: float) -> int:
-        return self._wall0 + round((stamp - self._t0) * 1e9)
-
     def _events(self, events) -> None:
         for event in events:
             self._event(*event)
 
     def _event(self, stamp: float, kind: str, rule: str, detail: str) -> None:
-        if self.log is not None and self._t0 is not None:
-            self.log.write("/jaxwbc/event", self._time_ns(stamp),
+        if self.log is not None and self._clock is not None:
+            self.log.write("/jaxwbc/event", self._clock.time_ns(stamp),
                            {"kind": kind, "rule": rule, "detail": detail,
                             "time": stamp - self._t0})  # fmt: skip
 

@@ -15,6 +15,8 @@ import jax
 import jax.numpy as jnp
 import numpy as np
 
+from jaxwbc.control.pytree import kind_of
+
 
 def _path_name(path) -> str:
     return ".".join(str(getattr(key, "name", getattr(key, "key", key))) for key in path)
@@ -45,13 +47,7 @@ def layout(named: Mapping[str, jax.Array], docs: Mapping[str, tuple[str, str]]) 
         field = name.split(".", 1)[-1].split(".")[0]
         unit, frame = docs.get(field, ("", ""))
         dtype = jnp.dtype(value.dtype)
-        kind = (
-            "bool"
-            if dtype == jnp.bool_
-            else "int"
-            if jnp.issubdtype(dtype, jnp.integer)
-            else "float"
-        )
+        kind = kind_of(dtype)
         size = int(np.prod(value.shape))
         fields.append(
             {"name": name, "offset": offset, "shape": list(value.shape), "kind": kind,
