@@ -58,6 +58,21 @@ def test_the_simulated_robot_in_its_own_process_relays_readings_commands_and_fau
         robot.close()
 
 
+def _count_loop_sleeps(loop, monkeypatch) -> list:
+    """The loop's own sleeps once its clock has started (`on_start`): one per cycle where
+    it sleeps then spins, none where it spins the whole period."""
+    thread, sleeps, started, sleep = threading.get_native_id(), [], [], time.sleep
+
+    def counted(seconds):
+        if started and threading.get_native_id() == thread:
+            sleeps.append(seconds)
+        sleep(seconds)
+
+    monkeypatch.setattr(time, "sleep", counted)
+    loop.on_start = lambda: started.append(True)
+    return sleeps
+
+
 @pytest.mark.parametrize("permitted", [True, False])
 def test_realtime_mode_takes_fifo_and_locked_memory_or_says_why_not(
     live, tmp_path, monkeypatch, permitted
@@ -65,10 +80,13 @@ def test_realtime_mode_takes_fifo_and_locked_memory_or_says_why_not(
     """--realtime: during the run the loop's thread is SCHED_FIFO, and so is the simulated
     robot's physics thread, one priority below (where this user may; else, forced here by
     refusing it, a one-line warning event for each naming the cause, and the normal
-    mode), and after it the loop's thread's scheduling is what it was."""
+    mode), and after it the loop's thread's scheduling is what it was. Pinned (where there
+    are two cores), a SCHED_FIFO loop sleeps between cycles, one refused it spins."""
     import errno
     import os
 
+    cores = os.sched_getaffinity(0)
+    core = max(cores) if len(cores) > 1 else None
     thread = threading.get_native_id()
     before = os.sched_getscheduler(thread)
     if not permitted:
@@ -89,14 +107,20 @@ def test_realtime_mode_takes_fifo_and_locked_memory_or_says_why_not(
         (os.sched_getscheduler(0), os.sched_getparam(0).sched_priority)  # 0: this thread
     )
     path = tmp_path / "run.mcap"
-    loop = RealTimeLoop(robot, live, rate=RATE, watchdog=RELAXED, realtime=True,
+    loop = RealTimeLoop(robot, live, rate=RATE, watchdog=RELAXED, realtime=True, pin=core,
                         log=mcap_log.McapLog(path, {}))  # fmt: skip
+    sleeps = _count_loop_sleeps(loop, monkeypatch)
     loop.run(0.3)
     events = [m for _, m in mcap_log.read(path)[1]["/jaxwbc/event"]]
     (start,) = [e for e in events if e["kind"] == "start"]
     warnings = [e["detail"] for e in events if e["kind"] == "warning"]
     obtained = loop.realtime_state["scheduler"] == "on"
     assert permitted or not obtained
+    assert loop.spins == (core is not None and not obtained)
+    if loop.spins:
+        assert sleeps == [] and "waits spinning" in start["detail"]
+    else:
+        assert len(sleeps) >= loop.summary.steps // 2 and "waits sleeping" in start["detail"]
     if obtained:
         assert seen[-1] == os.SCHED_FIFO and "scheduler on" in start["detail"]
         assert not any(w.startswith("--realtime: scheduler") for w in warnings)
@@ -114,14 +138,15 @@ def test_realtime_mode_takes_fifo_and_locked_memory_or_says_why_not(
 
 
 @pytest.mark.skipif(len(os.sched_getaffinity(0)) < 2, reason="needs two cores to pin to one")
-def test_a_pinned_loop_shares_its_core_with_xla_alone(live, tmp_path):
+def test_a_pinned_loop_shares_its_core_with_xla_alone(live, tmp_path, monkeypatch):
     """With `pin`, after the warm-up the loop's core holds the loop's thread and XLA's
     threads (its step waits for them: `realtime.keep_core`), every thread of a process
     the run started (here one with a thread of its own, as the simulated robot's and
     the log writer's processes are) runs on the other cores, a Python thread of this
     process (the in-process robot's physics) stays where it was, and the run's end gives
     the loop's and XLA's threads their cores back. No XLA thread found (a jaxlib that
-    names them otherwise) fails here rather than slowing the loop unnoticed."""
+    names them otherwise) fails here rather than slowing the loop unnoticed. The core
+    being the loop's, it spins there between cycles: it never sleeps once started."""
     cores = os.sched_getaffinity(0)
     core = max(cores)
     child = subprocess.Popen([sys.executable, "-c", "import threading, time; "
@@ -140,6 +165,7 @@ def test_a_pinned_loop_shares_its_core_with_xla_alone(live, tmp_path):
     path = tmp_path / "run.mcap"
     loop = RealTimeLoop(robot, live, rate=RATE, watchdog=RELAXED, pin=core,
                         log=mcap_log.McapLog(path, {}))  # fmt: skip
+    sleeps = _count_loop_sleeps(loop, monkeypatch)
     try:
         time.sleep(0.2)  # the child's thread has started
         loop.run(0.3)
@@ -150,7 +176,9 @@ def test_a_pinned_loop_shares_its_core_with_xla_alone(live, tmp_path):
     mine, xla = seen[-1]
     assert mine == {core} and xla and all(c == {core} for c in xla), seen[-1]
     assert physics[-1] == cores
+    assert loop.spins and sleeps == [] and loop.summary.steps > 0
     (start,) = [m for _, m in mcap_log.read(path)[1]["/jaxwbc/event"] if m["kind"] == "start"]
+    assert "waits spinning" in start["detail"]
     # the child, and any other this process started before (multiprocessing's tracker)
     assert re.search(f"core {core} to the loop and XLA's {len(xla)} threads, the [1-9][0-9]* "
                      "processes this one started", start["detail"]), start["detail"]  # fmt: skip

@@ -6,7 +6,9 @@ cycle that starts more than a whole period late skips to the next due time (each
 skipped period counts as a miss). With `pin` the loop's thread is pinned to that core
 (`os.sched_setaffinity` on its thread id) and, after the warm-up, XLA's threads (which
 its step waits for) join it there and the processes the run started (the simulated
-robot, the log's writer) move to the other cores (`deploy.realtime.keep_core`). With `realtime`,
+robot, the log's writer) move to the other cores (`deploy.realtime.keep_core`); the
+core being the loop's, it spins there the whole period instead of sleeping (not under
+SCHED_FIFO, see `SPIN`). With `realtime`,
 after the compile, the loop's thread takes SCHED_FIFO priority and the process's memory
 is locked (`deploy.realtime`); where the user may not, a one-line `warning` event says
 which and the loop runs in the normal mode. All are undone when the run ends.
@@ -84,7 +86,10 @@ STEP_SHARE = 0.5  # of the period: a step slower than this (median) cannot hold 
 #   two cores: a 0.5-0.7 ms step held 500 Hz with 0.3-2% of the periods missed)
 SPIN = 3e-4  # s: the loop sleeps until this long before a cycle is due, then spins: a
 #   sleep here overshoots by 0.1-1.8 ms (measured, p50-p99); the simulated robot runs in
-#   its own process, so the spin takes nothing from it
+#   its own process, so the spin takes nothing from it. Pinned (a core of its own) and
+#   not under SCHED_FIFO, the loop spins the whole period instead: on this two-core
+#   virtual machine a sleeping core woke up to 3.8 ms late now and then (the cycle then
+#   misses), a spinning one at most 1.6 ms (`benchmarks/loop_timing.py`, docs/robot.md)
 
 
 @dataclasses.dataclass
@@ -144,6 +149,7 @@ class RealTimeLoop:
         self._stale_at_start = False
         self.startup: dict = {}
         self.pinned = ""  # with `pin`: what was moved off the loop's core
+        self.spins = False  # whether the loop spins between cycles instead of sleeping
         self.startup_warning: str | None = None
         self.on_start = lambda: None  # called after the warm-up, before the clock starts
         self._t0: float | None = None
@@ -203,8 +209,14 @@ class RealTimeLoop:
         detail = (f"rate {1 / self.period:g} Hz, profile {self.profile.name}, "
                   f"controller compiled in {compiled:.2f} s, step {1e6 * step:.0f} us, "
                   f"sensor-age bounds {bounds}")  # fmt: skip
+        # A loop with a core of its own, at normal priority, spins the whole period on it.
+        # Not under SCHED_FIFO: a real-time thread that never sleeps starves the kernel's
+        # own threads on its core and is throttled by it (sched_rt_runtime_us).
+        self.spins = self.pin is not None and self.realtime_state.get("scheduler") != "on"
         if self.pinned:
             detail += f", {self.pinned}"
+        detail += (", waits spinning" if self.spins
+                   else f", waits sleeping, then spinning the last {1e3 * SPIN:g} ms")  # fmt: skip
         if self._stale_at_start:
             detail += ", sensors still stale after 2 s"
         if self.startup_warning:
@@ -218,6 +230,7 @@ class RealTimeLoop:
                 for what, obtained in self.realtime_state.items()
             )
         self._event(self._t0, "start", "", detail)
+        spin = self.period if self.spins else SPIN
         k = 0
         while True:
             due = self._t0 + k * self.period
@@ -228,8 +241,8 @@ class RealTimeLoop:
             if self.supervisor.finished(due, self.period):
                 return
             delay = due - time.perf_counter()
-            if delay > SPIN:
-                time.sleep(delay - SPIN)
+            if delay > spin:
+                time.sleep(delay - spin)
             while time.perf_counter() < due:  # the sleep's overshoot, spun off
                 pass
             missed = self._cycle(k, due)
