@@ -41,8 +41,9 @@ def add_parsers(add_command) -> None:
                      help="TOML with a [watchdog] table of thresholds")  # fmt: skip
     run.add_argument("--pin", default="auto", metavar="CORE",
                      help="the core the loop's thread (and XLA's) run on, the processes the "
-                     "run starts kept off it; auto: this process's last core where it has "
-                     "two or more; none: not pinned")  # fmt: skip
+                     "run starts kept off it; the loop spins there between cycles (it sleeps "
+                     "under --realtime); auto: this process's last core where it has two or "
+                     "more; none: not pinned")  # fmt: skip
     run.add_argument("--realtime", action="store_true",
                      help="SCHED_FIFO priority and locked memory for the loop, where this "
                      "user may (else a one-line warning and the normal mode)")  # fmt: skip
