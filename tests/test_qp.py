@@ -290,6 +290,11 @@ def test_warm_start(controller):
     for i in (0, 1, 2, 3):
         one = [a[i] for a in args]
         cold = solve(*one)
+        # Warm-started from its own solution (slot = row here: m <= n), the same problem
+        # starts on its optimal working set and takes no iteration.
+        same = solve(*one, warm_start=cold)
+        assert np.any(np.asarray(cold.active) != 0) and int(same.iterations) == 0
+        np.testing.assert_allclose(same.x, cold.x, atol=1e-10)
         # Next control step: slightly different admittance velocity.
         q2 = one[1] * 1.01
         cold2 = solve(one[0], q2, *one[2:])

@@ -5,7 +5,7 @@ XLA on CPU runs each `dot` as a separate library call of about a microsecond, an
 batches of tiny dots under `vmap` about ten times slower than the same arithmetic
 written elementwise, which XLA fuses with its neighbours (measured: a chain of eight
 4x4 products at batch 1024 took 1.17 ms as dots, 0.11 ms this way). The kinematics, the
-barrier rows, the QP assembly and the QP solver's iterations all use these.
+barrier rows, the QP assembly and the QP solver's warm start and iterations all use these.
 
 The Cholesky factor and the triangular inverse are unrolled for the same reason, and for
 one more: LAPACK's potrf and trsm are custom calls, and a custom call splits the

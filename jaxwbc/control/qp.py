@@ -517,37 +517,46 @@ def _warm_state(rows: _Rows, z0, nb, act0, dep_tol):
     act0 = jnp.where(
         ((act0 < 0) & jnp.isfinite(rows.lo)) | ((act0 > 0) & jnp.isfinite(rows.hi)), act0, 0
     )
-    # Slotted, the active general rows fill the first slots in row order; else slot = row.
     on_g = act0[:m] != 0
-    rank = jnp.cumsum(on_g) - 1 if K < m else np.arange(m)  # numpy: a constant mask
-    onehot = on_g[:, None] & (rank[:, None] == np.arange(K)[None, :])  # (m, K)
-    occ = jnp.any(onehot, axis=0)
-    srow = jnp.where(occ, jnp.argmax(onehot, axis=0), -1).astype(jnp.int32)
-    N_s = jnp.where(occ[:, None], C[jnp.clip(srow, 0, m - 1)], 0.0)
-    s_side = _slot_gather(act0[:m], srow, 0)
+    if K < m:  # slotted: the active general rows fill the first slots in row order
+        rank = jnp.cumsum(on_g) - 1
+        onehot = on_g[:, None] & (rank[:, None] == np.arange(K)[None, :])  # (m, K)
+        occ = jnp.any(onehot, axis=0)
+        srow = jnp.where(occ, jnp.argmax(onehot, axis=0), -1).astype(jnp.int32)
+        N_s = jnp.where(occ[:, None], C[jnp.clip(srow, 0, m - 1)], 0.0)
+        s_side = _slot_gather(act0[:m], srow, 0)
+        fixed_s = _entry_fixed(rows, srow, m, nb)
+        norm_s = _slot_gather(rows.norm[:m], srow, 1.0)
+    else:  # slot = row: the same values without the gathers
+        occ, srow = on_g, jnp.where(on_g, np.arange(m, dtype=np.int32), -1)
+        N_s = jnp.where(on_g[:, None], C, 0.0)
+        s_side = act0[:m]  # zero where the slot is empty
+        fixed_s = rows.fixed  # read below only where the entry is occupied
+        norm_s = jnp.where(on_g, rows.norm[:m], 1.0)
     sact = jnp.concatenate([s_side, act0[m:]]) if nb else s_side
     fix = (act0[m:] != 0).astype(dtype) if nb else None
     N_free = N_s * (1.0 - fix)[None, :] if nb else N_s
     occ_f = occ.astype(dtype)
     mask = occ_f[:, None] * occ_f[None, :]
-    G = (N_free @ N_free.T) * mask + np.eye(K, dtype=dtype) * (1.0 - occ_f)[:, None]
+    # multiply-and-sum, not `@`: batched, these two tiny dots were a sixth of the closed
+    # loop's time on the kinematic plant (`linalg`)
+    G = linalg.mm(N_free, N_free.T) * mask + np.eye(K, dtype=dtype) * (1.0 - occ_f)[:, None]
     # unrolled, not LAPACK: no custom call in the step (`linalg`)
     L = linalg.cholesky(G)
     L_inv = linalg.lower_triangular_inverse(L)
-    M = (L_inv.T @ L_inv) * mask
+    M = linalg.mm(L_inv.T, L_inv) * mask
     if K < m:
         warm = cold._replace(M=M, N=N_s, srow=srow, sact=sact, act=act0)
     else:
         warm = cold._replace(M=M, act=act0)
     st = _refine(rows, z0, st=warm, nb=nb, steps=2)
     pivots = jnp.sum(L * np.eye(K, dtype=dtype), axis=1) ** 2  # no index arrays
-    norm_s = _slot_gather(rows.norm[:m], srow, 1.0)
     n_active = jnp.sum(act0 != 0)
     ok = (
         jnp.all(jnp.isfinite(M))
         & jnp.all(jnp.isfinite(st.lam))
         & jnp.all(pivots > dep_tol * norm_s**2)
-        & jnp.all((-sact * st.lam >= 0.0) | _entry_fixed(rows, srow, m, nb) | (sact == 0))
+        & jnp.all((-sact * st.lam >= 0.0) | fixed_s | (sact == 0))
         & (n_active <= n)
         & (jnp.sum(on_g) <= K)
     )
