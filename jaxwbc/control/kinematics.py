@@ -218,11 +218,15 @@ def offset_point_jacobian(J: jax.Array, offset_world: jax.Array) -> jax.Array:
     return J[:3] - mm(skew(offset_world), J[3:])
 
 
+def far_end_offset(robot: Robot, R_world_tool: jax.Array) -> jax.Array:
+    """(3,) the plank's far end's offset from the tool, world frame."""
+    return R_world_tool @ (robot.plank_length * robot.plank_axis_tool)
+
+
 def far_end(robot: Robot, base_pose: jax.Array, q_arm: jax.Array) -> tuple[WholeBody, jax.Array]:
     """(whole-body kinematics, the plank's far end's offset from the tool, world frame)."""
     kin = whole_body(robot, base_pose, q_arm)
-    offset = kin.R_world_tool @ (robot.plank_length * robot.plank_axis_tool)
-    return kin, offset
+    return kin, far_end_offset(robot, kin.R_world_tool)
 
 
 def point_speeds(robot: Robot, base_pose: jax.Array, q_arm: jax.Array, qdot: jax.Array):

@@ -19,6 +19,7 @@ from jax import lax
 
 from jaxwbc.control import qp
 from jaxwbc.control.controller import Command, Info, Observation, Params, State, init, step
+from jaxwbc.control.kinematics import far_end_offset
 from jaxwbc.control.pytree import kind_of
 from jaxwbc.control.robot import Robot
 from jaxwbc.errors import ConfigError
@@ -63,7 +64,7 @@ def command_point_speeds(robot: Robot, new_state: State) -> jax.Array:
     tool's rotation there: v_end = v_tool + w x (R p_end). The step's own kinematics,
     not a second `kinematics.whole_body` (that cost ~6 us of the step's kernel)."""
     twist = new_state.twist
-    offset = new_state.tool_rotation @ (robot.plank_length * robot.plank_axis_tool)
+    offset = far_end_offset(robot, new_state.tool_rotation)
     v_end = twist[:3] + jnp.cross(twist[3:], offset)
     return jnp.stack([jnp.linalg.norm(twist[:3]), jnp.linalg.norm(v_end)])
 

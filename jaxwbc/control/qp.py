@@ -528,7 +528,7 @@ def _warm_state(rows: _Rows, z0, nb, act0, dep_tol):
         fixed_s = _entry_fixed(rows, srow, m, nb)
         norm_s = _slot_gather(rows.norm[:m], srow, 1.0)
     else:  # slot = row: the same values without the gathers
-        occ, srow = on_g, jnp.where(on_g, np.arange(m, dtype=np.int32), -1)
+        occ = on_g
         N_s = jnp.where(on_g[:, None], C, 0.0)
         s_side = act0[:m]  # zero where the slot is empty
         fixed_s = rows.fixed  # read below only where the entry is occupied
