@@ -185,6 +185,34 @@ def test_damped_pinv_is_bounded_near_singularities():
     assert norms.max() <= bound * (1 + 1e-9), norms
 
 
+def test_damped_least_squares_applies_the_damped_pinv():
+    """J^T (J J^T + lambda^2 I)^-1 v solved for v equals the pseudo-inverse applied to v:
+    the Moore-Penrose solution (numpy's SVD) where J is regular, and damped_pinv(J) v
+    (bounded, tested above) near and at singularities, where lambda > 0."""
+    rng = np.random.default_rng(8)
+    base, q_arm, _ = random_states(9)
+    J = np.asarray(jax.vmap(lambda b, q: K.jacobian(ROBOT, b, q))(base, q_arm))
+    regular = np.linalg.svd(J, compute_uv=False)[:, -1] >= K.PINV_THRESHOLD
+    singular = [np.asarray(K.jacobian(ROBOT, jnp.zeros(3), jnp.zeros(6)))]
+    for smallest in [0.0, 1e-6, 0.02]:
+        U, _ = np.linalg.qr(rng.normal(size=(6, 6)))
+        V, _ = np.linalg.qr(rng.normal(size=(8, 8)))
+        singular.append(U @ np.diag([2.0, 1.5, 1.0, 0.5, 0.3, smallest]) @ V[:6])
+    J = np.concatenate([J, np.array(singular)])
+    v = rng.normal(size=(J.shape[0], 6))
+    solved = np.asarray(jax.vmap(K.damped_least_squares)(jnp.asarray(J), jnp.asarray(v)))
+    applied = np.einsum("bij,bj->bi", np.asarray(jax.vmap(K.damped_pinv)(jnp.asarray(J))), v)
+    np.testing.assert_allclose(solved, applied, rtol=0, atol=1e-11)
+    moore_penrose = np.einsum(
+        "bij,bj->bi", np.linalg.pinv(J[: regular.size][regular]), v[: regular.size][regular]
+    )
+    np.testing.assert_allclose(solved[: regular.size][regular], moore_penrose, rtol=0, atol=1e-9)
+    assert (
+        np.abs(solved[regular.size :]).max()
+        <= np.abs(v[regular.size :]).sum(axis=1).max() / K.PINV_THRESHOLD
+    )
+
+
 # --- base integration ------------------------------------------------------------------
 
 

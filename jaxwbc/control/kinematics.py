@@ -333,12 +333,31 @@ def damped_pinv(J: jax.Array, threshold: float | jax.Array = PINV_THRESHOLD) -> 
     are exact wherever lambda = 0, and drop only d(lambda)/dJ inside the damped region,
     where eigenvalue derivatives of a near-degenerate J J^T are ill-conditioned.
     """
+    return _cholesky_solve(_damped_gram_factor(J, threshold), J).T
+
+
+def damped_least_squares(
+    J: jax.Array, target: jax.Array, threshold: float | jax.Array = PINV_THRESHOLD
+) -> jax.Array:
+    """(n,) `damped_pinv(J, threshold) @ target`, as J^T (J J^T + lambda^2 I)^-1 target.
+
+    The same map with the system solved for the one right-hand side: the (m,) vector
+    instead of the (m, n) J. Under `vmap` XLA fuses the product into a single kernel
+    and recomputes its operands once for each output element, so solving for J (about
+    1.3 us per environment at batch 512, a tenth of the closed loop's step) cost n
+    times more than solving for `target`.
+    """
+    return mm(_cholesky_solve(_damped_gram_factor(J, threshold), target), J)
+
+
+def _damped_gram_factor(J: jax.Array, threshold) -> list[list[jax.Array]]:
+    """The Cholesky factor of J J^T + lambda^2 I (lambda as in `damped_pinv`)."""
     gram = mm(J, J.T)
     threshold_sq = jnp.asarray(threshold, gram.dtype) ** 2
     sigma_min_sq = smallest_eigenvalue(jax.lax.stop_gradient(gram), threshold_sq)
     damping = jax.lax.stop_gradient(jnp.maximum(threshold_sq - sigma_min_sq, 0.0))
     regularised = gram + damping * jnp.asarray(np.eye(gram.shape[0], dtype=gram.dtype))
-    return _cholesky_solve(_cholesky(regularised), J).T
+    return _cholesky(regularised)
 
 
 def unicycle_from_wheels(radius, separation, left, right):

@@ -22,7 +22,7 @@ import jax
 import jax.numpy as jnp
 import numpy as np
 
-from jaxwbc.control import kinematics, linalg, qp
+from jaxwbc.control import kinematics, qp
 from jaxwbc.control.barriers import Rows
 from jaxwbc.control.fields import ParamGroup, group, param
 from jaxwbc.control.robot import N_JOINTS, N_QDOT, N_WHEELS
@@ -71,7 +71,7 @@ def admittance_qdot(params: MotionParams, J: jax.Array, velocity: jax.Array) -> 
     """qdot_adm (N_QDOT,): the W-weighted damped pseudo-inverse of J applied to `velocity`."""
     weight = jnp.asarray(params.qdot_weight, J.dtype)
     scale = jax.lax.rsqrt(weight)
-    return scale * linalg.mm(kinematics.damped_pinv(J * scale[None, :]), velocity)
+    return scale * kinematics.damped_least_squares(J * scale[None, :], velocity)
 
 
 def speed_max(params: MotionParams, dtype) -> jax.Array:
