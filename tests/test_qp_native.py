@@ -136,6 +136,64 @@ def test_warm_starts_batch_1_and_nested_vmap_agree():
     assert _relative(nested[1].x, nested[0].x).max() <= 1e-9
 
 
+def _warm_from(solution, active, active_box):
+    return solution._replace(active=jnp.asarray(active), active_box=jnp.asarray(active_box))
+
+
+@functools.cache
+def _warm_batched(backend: str, options=qp.Options()):  # noqa: B008 (frozen)
+    solve = functools.partial(qp.solve, options=options, backend=backend)
+    return jax.jit(jax.vmap(lambda *a: solve(*a[:-1], warm_start=a[-1])))
+
+
+def test_batched_warm_starts_agree_accepted_or_rejected():
+    """The native warm start (the working set factorised on its own rows) against the
+    JAX one (every instance's whole system): equal status and iteration counts, so
+    the same working sets were accepted or fell back to the cold start, and x to 1e-9.
+    Warm starts from each instance's own solution of a perturbed problem (mostly
+    accepted), from another instance's (often not dual feasible: rejected), and from
+    random sides, some on infinite bounds (filtered out)."""
+    rng = np.random.default_rng(35)
+    sets = [
+        ("controller", testing.controller_qps(36, 128, n_cbf=8)[:7], qp.Options(), 0.0),
+        ("equality", testing.planted_qps(38, 32, 12, 16, "equality")[:5], qp.Options(), 0.0),
+    ]
+    dense = testing.dense_qps(37, 24, 6, 24)
+    # above cond(P) = 1e8 the backends' two orders of the same sums differ by up to
+    # float64's floor on such problems, ~1e-7 (module docstring); the perturbed
+    # problems' own floors are not known, so the bound is that
+    sets.append(("dense 6x24", dense[:5], DENSE_OPTIONS, np.where(dense.cond <= 1e8, 0.0, 1e-7)))
+    for name, data, options, floor in sets:
+        args = [jnp.asarray(v) for v in data]
+        first = _batched("jax", options)(*args)
+        assert np.all(np.asarray(first.status) == qp.SOLVED), name
+        q = args[1] * (1.0 + 0.02 * jnp.asarray(rng.normal(size=args[1].shape)))
+        perturbed = [args[0], q, *args[2:]]
+        sides = lambda shape: jnp.asarray(rng.integers(-1, 2, size=shape), jnp.int32)  # noqa: E731
+        starts = {
+            "own": first,
+            "another's": jax.tree.map(lambda a: jnp.roll(a, 1, axis=0), first),
+            "random": _warm_from(first, sides(first.active.shape), sides(first.active_box.shape)),
+        }
+        accepted = {}
+        for start_name, start in starts.items():
+            out = [jax.tree.map(np.asarray, _warm_batched(b, options)(*perturbed, start))
+                   for b in ("jax", "native")]  # fmt: skip
+            ref, native = out
+            label = f"{name}, {start_name}"
+            np.testing.assert_array_equal(native.status, ref.status, err_msg=label)
+            np.testing.assert_array_equal(native.iterations, ref.iterations, err_msg=label)
+            solved = ref.status == qp.SOLVED
+            assert solved.mean() >= 0.9, label
+            tol = np.maximum(1e-9, np.broadcast_to(floor, solved.shape))[solved]
+            assert np.all(_relative(native.x[solved], ref.x[solved]) <= tol), label
+            cold = jax.tree.map(np.asarray, _batched("jax", options)(*perturbed))
+            accepted[start_name] = np.mean(ref.iterations < cold.iterations)
+        # each kind of start exercised: some warm starts taken, some refused
+        assert accepted["own"] >= 0.25, (name, accepted)
+        assert accepted["another's"] < accepted["own"], (name, accepted)
+
+
 def test_gradients_agree():
     data = testing.planted_qps(34, 1, 6, 8, "generic")
     P, q, A, l, u = (jnp.asarray(v[0]) for v in data[:5])

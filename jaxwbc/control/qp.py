@@ -744,14 +744,14 @@ def backend_in_effect(backend: str | None = None) -> str:
 
 def _gi_solve(rows: _Rows, z0, nb, act0, options: Options, backend: str) -> _State:
     _, dep_tol = options.tolerances(z0.dtype)
-    st = _cold_state(rows, z0, nb) if act0 is None else _warm_state(rows, z0, nb, act0, dep_tol)
     # l > u on a row can never be met; say so before iterating.
-    status = jnp.where(jnp.any(rows.lo > rows.hi), PRIMAL_INFEASIBLE, st.status)
-    st = st._replace(status=status.astype(jnp.int32))
-    if backend == "native":
+    status = jnp.where(jnp.any(rows.lo > rows.hi), PRIMAL_INFEASIBLE, _RUNNING).astype(jnp.int32)
+    if backend == "native":  # the warm start too: it factorises only the working set
         steps = options.refinement(z0.dtype)
-        return qp_native.iterate(rows, z0, st, nb, dep_tol, options.max_iter, steps)
-    return _kernel(nb, options)(rows, z0, st)
+        cold = _cold_state(rows, z0, nb)
+        return qp_native.solve(rows, z0, cold, act0, status, nb, dep_tol, options.max_iter, steps)
+    st = _cold_state(rows, z0, nb) if act0 is None else _warm_state(rows, z0, nb, act0, dep_tol)
+    return _kernel(nb, options)(rows, z0, st._replace(status=status))
 
 
 def _bad_input(P, q, A, l, u, lb, ub):

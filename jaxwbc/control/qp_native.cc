@@ -1,19 +1,22 @@
-// The Goldfarb–Idnani iterations of `jaxwbc.control.qp` in C++, behind the XLA FFI.
+// The Goldfarb–Idnani solve of `jaxwbc.control.qp` in C++, behind the XLA FFI.
 //
-// This is `qp._iterate` (the add/drop loop of `qp._step`, then `qp._refine`) for a
-// whole batch in one call: the problem's scaling, the warm start, the sanitising of
-// bad input, the back-transform to x and the implicit gradient stay in JAX, so both
-// backends share everything but the loop. Each instance runs exactly as many steps as
-// it needs (the JAX backend schedules lanes to get close to that), and nothing is
-// allocated per step. The arithmetic follows `qp._step` line by line; the variable
-// names are those of the Python, whose comments carry the derivations.
+// This is `qp._warm_state` (or `qp._cold_state`), then `qp._iterate` (the add/drop loop
+// of `qp._step`, then `qp._refine`) for a whole batch in one call: the problem's
+// scaling, the sanitising of bad input, the back-transform to x and the implicit
+// gradient stay in JAX, so both backends share everything but the solve itself. Each
+// instance runs exactly as many steps as it needs (the JAX backend schedules lanes to
+// get close to that), the warm start factorises only the rows of the working set (in
+// JAX, under `vmap`, the whole (K, K) system of every instance), and nothing is
+// allocated per step. The arithmetic follows `qp` line by line; the variable names are
+// those of the Python, whose comments carry the derivations.
 //
 // Buffers (B instances, m general rows, n variables, nb = n or 0 box rows, K slots,
 // Ks = K when slotted (m > n) else 0, E = K + nb working-set entries, R = m + nb):
-//   C (B, m, n)  rows (B, R, 6) = lo, hi, norm, thr_lo, thr_hi, fixed   z0 (B, n)
-//   z (B, n)  lam (B, E)  M (B, K, K)  N (B, Ks, n)  srow (B, Ks)  sact (B, E or 0)
-//   act (B, R)  status (B,)
-// and out the same state after the loop and the refinement, with `it` (B,).
+//   in   C (B, m, n)  rows (B, R, 6) = lo, hi, norm, thr_lo, thr_hi, fixed   z0 (B, n)
+//        act0 (B, R): the warm start's active set (read where `warm` is set)
+//        status (B,): `qp._RUNNING`, or the status to stop at (l > u on some row)
+//   out  z (B, n)  lam (B, E)  srow (B, Ks)  act (B, R)  it (B,)  status (B,)
+// The working set's inverse M, the slots' rows N and their sides sact are scratch.
 
 #include <algorithm>
 #include <atomic>
@@ -70,8 +73,13 @@ struct Work {
   std::vector<T> inv_norm, w, v_lo, v_hi, c_p, n_p, Nn, ru_g, tmp, ct_r, d, ru, v, c_hat;
   std::vector<T> b, b_s, res, cand, res_c, zt, fr;
   std::vector<int32_t> srow_old;
-  Work(int m, int n, int nb, int K) {
+  std::vector<T> M, N, G, L, L_inv;  // the state's inverse and slots' rows; the warm start's
+  std::vector<int32_t> sact;
+  std::vector<int> occupied_slots, refine_slots;
+  Work(int m, int n, int nb, int K, bool slotted) {
     int R = m + nb, E = K + nb;
+    M.resize(K * K), G.resize(K * K), L.resize(K * K), L_inv.resize(K * K);
+    N.resize(slotted ? K * n : 0), sact.resize(slotted ? E : 0), occupied_slots.resize(K), refine_slots.resize(K);
     for (auto* a : {&inv_norm, &w, &v_lo, &v_hi}) a->resize(R);
     for (auto* a : {&c_p, &n_p, &tmp, &ct_r, &d, &c_hat, &zt, &fr}) a->resize(n);
     for (auto* a : {&Nn, &ru_g, &v, &b_s, &res, &cand, &res_c}) a->resize(K);
@@ -296,19 +304,30 @@ void refine(const Problem<T>& pr, State<T>& st, int steps, Work<T>& wk) {
   for (int s = 0; s < K; ++s)
     wk.b_s[s] = pr.slotted ? (st.srow[s] >= 0 ? wk.b[st.srow[s]] : T(0)) : wk.b[s];
 
+  // Only the occupied slots enter: an empty slot's residual is zero, and so is its row
+  // of M, and a slot whose multiplier is zero adds nothing to z. The same sums as the
+  // JAX form's over every slot, without their zero terms (most working sets are empty
+  // or hold a row or two).
+  int* slots = wk.refine_slots.data();
+  int q = 0;
+  for (int s = 0; s < K; ++s)
+    if (occupied(pr, st, s)) slots[q++] = s;
   auto primal = [&](const T* lam, std::vector<T>& z) {
     for (int j = 0; j < n; ++j) z[j] = pr.z0[j];
     for (int s = 0; s < K; ++s)
-      for (int j = 0; j < n; ++j) z[j] += lam[s] * N[s * n + j];
+      if (lam[s] != T(0))
+        for (int j = 0; j < n; ++j) z[j] += lam[s] * N[s * n + j];
     for (int j = 0; j < nb; ++j)
       if (st.act[m + j] != 0) z[j] = wk.b[m + j];
   };
   auto residual = [&](const T* lam, std::vector<T>& res) {
     primal(lam, wk.zt);
-    for (int s = 0; s < K; ++s) {
+    std::fill(res.begin(), res.begin() + K, T(0));
+    for (int a = 0; a < q; ++a) {
+      const int s = slots[a];
       T acc = 0;
       for (int j = 0; j < n; ++j) acc += N[s * n + j] * wk.zt[j];
-      res[s] = occupied(pr, st, s) ? wk.b_s[s] - acc : T(0);
+      res[s] = wk.b_s[s] - acc;
     }
   };
   const T eps = std::numeric_limits<T>::epsilon();
@@ -317,10 +336,12 @@ void refine(const Problem<T>& pr, State<T>& st, int steps, Work<T>& wk) {
   for (int j = 0; j < n; ++j) z0_max = std::max(z0_max, std::abs(pr.z0[j]));
   const T floor = T(16) * eps * (T(1) + max_abs(wk.b, R) + norm_max * z0_max);
   residual(st.lam, wk.res);
-  for (int k = 0; k < steps; ++k) {
-    for (int s = 0; s < K; ++s) {
+  for (int k = 0; k < steps && q > 0; ++k) {
+    std::copy(st.lam, st.lam + K, wk.cand.begin());
+    for (int a = 0; a < q; ++a) {
+      const int s = slots[a];
       T acc = 0;
-      for (int r = 0; r < K; ++r) acc += st.M[s * K + r] * wk.res[r];
+      for (int c = 0; c < q; ++c) acc += st.M[s * K + slots[c]] * wk.res[slots[c]];
       wk.cand[s] = st.lam[s] + acc;
     }
     residual(wk.cand.data(), wk.res_c);
@@ -333,7 +354,8 @@ void refine(const Problem<T>& pr, State<T>& st, int steps, Work<T>& wk) {
   for (int j = 0; j < n; ++j) st.z[j] = wk.zt[j];
   for (int j = 0; j < nb; ++j) {
     T acc = 0;
-    for (int s = 0; s < K; ++s) acc += st.lam[s] * N[s * n + j];
+    for (int s = 0; s < K; ++s)
+      if (st.lam[s] != T(0)) acc += st.lam[s] * N[s * n + j];
     st.lam[K + j] = st.act[m + j] != 0 ? st.z[j] - pr.z0[j] - acc : T(0);
   }
   bool off = false;
@@ -346,53 +368,142 @@ void refine(const Problem<T>& pr, State<T>& st, int steps, Work<T>& wk) {
   if (st.status == kSolved && off) st.status = kInaccurate;
 }
 
+// `qp._cold_state`: the empty working set; with a box, z on the box clip of z0.
+template <typename T>
+void cold_start(const Problem<T>& pr, State<T>& st) {
+  const int m = pr.m, n = pr.n, nb = pr.nb, K = pr.K, E = pr.E, R = pr.R;
+  std::copy(pr.z0, pr.z0 + n, st.z);
+  std::fill(st.lam, st.lam + E, T(0));
+  std::fill(st.M, st.M + K * K, T(0));
+  std::fill(st.act, st.act + R, 0);
+  if (pr.slotted) {
+    std::fill(st.N, st.N + K * n, T(0));
+    std::fill(st.srow, st.srow + K, -1);
+    std::fill(st.sact, st.sact + E, 0);
+  }
+  for (int j = 0; j < nb; ++j) {
+    const T lo = pr.lo(m + j), hi = pr.hi(m + j), z0 = pr.z0[j];
+    st.z[j] = std::min(std::max(z0, lo), std::max(lo, hi));
+    const int32_t side = z0 < lo ? -1 : (z0 > hi ? 1 : 0);
+    st.act[m + j] = side;
+    if (pr.slotted) st.sact[K + j] = side;
+    st.lam[K + j] = st.z[j] - z0;
+  }
+}
+
+// `qp._warm_state`: the working set of the previous active set `act0`, refined; false
+// (and `st` to be reset to the cold start) unless it factors and is dual feasible. The
+// Gram matrix is factorised on the occupied slots alone: with the empty slots' identity
+// rows of the JAX form, its factor and inverse are the same on them.
+template <typename T>
+bool warm_start(const Problem<T>& pr, State<T>& st, const int32_t* act0, T dep_tol, Work<T>& wk) {
+  const int m = pr.m, n = pr.n, nb = pr.nb, K = pr.K, E = pr.E, R = pr.R;
+  cold_start(pr, st);
+  int active = 0, general = 0;
+  for (int i = 0; i < R; ++i) {  // a row cannot be active on a side whose bound is infinite
+    const int32_t side = act0[i];
+    const bool kept = (side < 0 && std::isfinite(pr.lo(i))) || (side > 0 && std::isfinite(pr.hi(i)));
+    st.act[i] = kept ? side : 0;
+    active += st.act[i] != 0;
+    general += i < m && st.act[i] != 0;
+  }
+  if (active > n || general > K) return false;
+  if (pr.slotted) {  // the active general rows fill the first slots in row order
+    for (int i = 0, s = 0; i < m; ++i)
+      if (st.act[i] != 0) {
+        st.srow[s] = i;
+        st.sact[s] = st.act[i];
+        std::copy(pr.C + i * n, pr.C + (i + 1) * n, st.N + s * n);
+        ++s;
+      }
+    for (int j = 0; j < nb; ++j) st.sact[K + j] = st.act[m + j];
+  }
+  const T* N = normals(pr, st);
+  int q = 0;
+  for (int s = 0; s < K; ++s)
+    if (occupied(pr, st, s)) wk.occupied_slots[q++] = s;
+  if (q < K && !(T(1) > dep_tol)) return false;  // the empty slots' unit pivots
+  // G = N_free N_free' on the occupied slots, then its factor L, L^-1 and M = L^-T L^-1
+  T *G = wk.G.data(), *L = wk.L.data(), *L_inv = wk.L_inv.data();
+  for (int a = 0; a < q; ++a)
+    for (int c = 0; c < q; ++c) {
+      const T *row_a = N + wk.occupied_slots[a] * n, *row_c = N + wk.occupied_slots[c] * n;
+      T acc = 0;
+      for (int j = 0; j < n; ++j) acc += row_a[j] * free_of(pr, st, j) * (row_c[j] * free_of(pr, st, j));
+      G[a * q + c] = acc;
+    }
+  for (int j = 0; j < q; ++j) {
+    T acc = 0;
+    for (int k = 0; k < j; ++k) acc += L[j * q + k] * L[j * q + k];
+    const T pivot = std::sqrt(G[j * q + j] - acc);
+    const int s = wk.occupied_slots[j];
+    const T norm = pr.slotted ? pr.norm(st.srow[s]) : pr.norm(s);
+    if (!(pivot * pivot > dep_tol * (norm * norm))) return false;  // dependent (or NaN)
+    L[j * q + j] = pivot;
+    for (int i = j + 1; i < q; ++i) {
+      T dot = 0;
+      for (int k = 0; k < j; ++k) dot += L[i * q + k] * L[j * q + k];
+      L[i * q + j] = (G[i * q + j] - dot) / pivot;
+    }
+  }
+  for (int i = 0; i < q; ++i)
+    for (int c = 0; c < q; ++c) {
+      T acc = 0;
+      for (int k = 0; k < i; ++k) acc += L[i * q + k] * L_inv[k * q + c];
+      L_inv[i * q + c] = ((i == c ? T(1) : T(0)) - acc) / L[i * q + i];
+    }
+  for (int a = 0; a < q; ++a)
+    for (int c = 0; c < q; ++c) {
+      T acc = 0;
+      for (int k = 0; k < q; ++k) acc += L_inv[k * q + a] * L_inv[k * q + c];
+      if (!std::isfinite(acc)) return false;
+      st.M[wk.occupied_slots[a] * K + wk.occupied_slots[c]] = acc;
+    }
+  st.status = kRunning;
+  refine(pr, st, 2, wk);
+  for (int e = 0; e < E; ++e) {
+    const int32_t side = entry_side(pr, st, e);
+    if (!std::isfinite(st.lam[e])) return false;
+    if (!(T(-side) * st.lam[e] >= T(0) || entry_fixed(pr, st, e) || side == 0)) return false;
+  }
+  return true;
+}
+
 int64_t last(ffi::AnyBuffer::Dimensions dims, int from_end) {
   return dims.size() >= size_t(from_end) ? dims[dims.size() - from_end] : 0;
 }
 
 template <typename T>
-ffi::Error run(ffi::ThreadPool pool, ffi::AnyBuffer C, ffi::AnyBuffer rows, ffi::AnyBuffer z0, ffi::AnyBuffer z,
-               ffi::AnyBuffer lam, ffi::AnyBuffer M, ffi::AnyBuffer N, ffi::AnyBuffer srow,
-               ffi::AnyBuffer sact, ffi::AnyBuffer act, ffi::AnyBuffer status, int64_t nb,
+ffi::Error run(ffi::ThreadPool pool, ffi::AnyBuffer C, ffi::AnyBuffer rows, ffi::AnyBuffer z0,
+               ffi::AnyBuffer act0, ffi::AnyBuffer status, int64_t nb, int64_t slots, bool warm,
                double dep_tol, int64_t max_iter, int64_t refine_steps,
                ffi::Result<ffi::AnyBuffer> z_out, ffi::Result<ffi::AnyBuffer> lam_out,
-               ffi::Result<ffi::AnyBuffer> M_out, ffi::Result<ffi::AnyBuffer> N_out,
-               ffi::Result<ffi::AnyBuffer> srow_out, ffi::Result<ffi::AnyBuffer> sact_out,
-               ffi::Result<ffi::AnyBuffer> act_out, ffi::Result<ffi::AnyBuffer> it_out,
-               ffi::Result<ffi::AnyBuffer> status_out) {
+               ffi::Result<ffi::AnyBuffer> srow_out, ffi::Result<ffi::AnyBuffer> act_out,
+               ffi::Result<ffi::AnyBuffer> it_out, ffi::Result<ffi::AnyBuffer> status_out) {
   const int m = int(last(C.dimensions(), 2)), n = int(last(C.dimensions(), 1));
-  const int K = int(last(M.dimensions(), 1));
-  const int Ks = int(last(N.dimensions(), 2));
+  const int K = int(slots);
+  const int Ks = int(last(srow_out->dimensions(), 1));
   const int E = K + int(nb), R = m + int(nb);
-  if (n <= 0 || m <= 0 || K != std::min(m, n) || (Ks != 0 && Ks != K))
+  if (n <= 0 || m <= 0 || K != std::min(m, n) || (Ks != 0 && Ks != K) || (Ks != 0) != (K < m))
     return ffi::Error::InvalidArgument("qp_native: inconsistent shapes");
   const int64_t batch = int64_t(z0.element_count()) / n;
-  const int S = Ks ? E : 0;
   // every buffer must hold `batch` instances: a mismatch would write out of bounds
   const bool consistent =
       C.element_count() == size_t(batch * m * n) && rows.element_count() == size_t(batch * R * 6) &&
-      z.element_count() == size_t(batch * n) && lam.element_count() == size_t(batch * E) &&
-      M.element_count() == size_t(batch * K * K) && N.element_count() == size_t(batch * Ks * n) &&
-      srow.element_count() == size_t(batch * Ks) && sact.element_count() == size_t(batch * S) &&
-      act.element_count() == size_t(batch * R) && status.element_count() == size_t(batch) &&
+      act0.element_count() == size_t(batch * R) && status.element_count() == size_t(batch) &&
+      z_out->element_count() == size_t(batch * n) && lam_out->element_count() == size_t(batch * E) &&
+      srow_out->element_count() == size_t(batch * Ks) && act_out->element_count() == size_t(batch * R) &&
       it_out->element_count() == size_t(batch) && status_out->element_count() == size_t(batch);
   if (!consistent) return ffi::Error::InvalidArgument("qp_native: inconsistent batch sizes");
 
-  auto copy = [](ffi::AnyBuffer from, ffi::Result<ffi::AnyBuffer>& to) {
-    if (from.size_bytes()) std::memcpy(to->untyped_data(), from.untyped_data(), from.size_bytes());
-  };
-  copy(z, z_out), copy(lam, lam_out), copy(M, M_out), copy(N, N_out);
-  copy(srow, srow_out), copy(sact, sact_out), copy(act, act_out);
   const T* C_data = static_cast<const T*>(C.untyped_data());
   const T* rows_data = static_cast<const T*>(rows.untyped_data());
   const T* z0_data = static_cast<const T*>(z0.untyped_data());
+  const int32_t* act0_data = static_cast<const int32_t*>(act0.untyped_data());
   const int32_t* status_in = static_cast<const int32_t*>(status.untyped_data());
   T* zo = static_cast<T*>(z_out->untyped_data());
   T* lo = static_cast<T*>(lam_out->untyped_data());
-  T* Mo = static_cast<T*>(M_out->untyped_data());
-  T* No = static_cast<T*>(N_out->untyped_data());
   int32_t* so = static_cast<int32_t*>(srow_out->untyped_data());
-  int32_t* sao = static_cast<int32_t*>(sact_out->untyped_data());
   int32_t* ao = static_cast<int32_t*>(act_out->untyped_data());
   int32_t* ito = static_cast<int32_t*>(it_out->untyped_data());
   int32_t* sto = static_cast<int32_t*>(status_out->untyped_data());
@@ -401,8 +512,9 @@ ffi::Error run(ffi::ThreadPool pool, ffi::AnyBuffer C, ffi::AnyBuffer rows, ffi:
     for (int64_t b = first; b < last; ++b) {
       Problem<T> pr{m, n, int(nb), K, E, R, Ks > 0,
                     C_data + b * m * n, rows_data + b * R * 6, z0_data + b * n};
-      State<T> st{zo + b * n, lo + b * E, Mo + b * K * K, No + b * Ks * n,
-                  so + b * Ks, sao + b * S, ao + b * R};
+      State<T> st{zo + b * n, lo + b * E, wk.M.data(), wk.N.data(),
+                  so + b * Ks, wk.sact.data(), ao + b * R};
+      if (!(warm && warm_start(pr, st, act0_data + b * R, T(dep_tol), wk))) cold_start(pr, st);
       st.status = status_in[b];
       // the violations' scale, once per instance: a product per row and step, not a division
       for (int i = 0; i < R; ++i) wk.inv_norm[i] = T(1) / pr.norm(i);
@@ -427,7 +539,7 @@ ffi::Error run(ffi::ThreadPool pool, ffi::AnyBuffer C, ffi::AnyBuffer rows, ffi:
   };
   auto shared = std::make_shared<Shared>();
   auto drain = [=]() {
-    Work<T> wk(m, n, int(nb), K);
+    Work<T> wk(m, n, int(nb), K, Ks > 0);
     for (int64_t c; (c = shared->next.fetch_add(1)) < chunks;) {
       solve_chunk(c * kChunk, std::min(batch, (c + 1) * kChunk), wk);
       if (shared->finished.fetch_add(1) + 1 == chunks) {
@@ -445,7 +557,7 @@ ffi::Error run(ffi::ThreadPool pool, ffi::AnyBuffer C, ffi::AnyBuffer rows, ffi:
 }
 
 // The handler: `run` for the dtype of C (the other buffers' types follow from it).
-auto Iterate = [](ffi::ThreadPool pool, ffi::AnyBuffer C, auto... rest) -> ffi::Error {
+auto Solve = [](ffi::ThreadPool pool, ffi::AnyBuffer C, auto... rest) -> ffi::Error {
   switch (C.element_type()) {
     case ffi::DataType::F64:
       return run<double>(pool, C, rest...);
@@ -458,30 +570,23 @@ auto Iterate = [](ffi::ThreadPool pool, ffi::AnyBuffer C, auto... rest) -> ffi::
 
 }  // namespace
 
-XLA_FFI_DEFINE_HANDLER_SYMBOL(JaxwbcQpIterate, Iterate,
+XLA_FFI_DEFINE_HANDLER_SYMBOL(JaxwbcQpSolve, Solve,
                               ffi::Ffi::Bind()
                                   .Ctx<ffi::ThreadPool>()
                                   .Arg<ffi::AnyBuffer>()  // C
                                   .Arg<ffi::AnyBuffer>()  // rows
                                   .Arg<ffi::AnyBuffer>()  // z0
-                                  .Arg<ffi::AnyBuffer>()  // z
-                                  .Arg<ffi::AnyBuffer>()  // lam
-                                  .Arg<ffi::AnyBuffer>()  // M
-                                  .Arg<ffi::AnyBuffer>()  // N
-                                  .Arg<ffi::AnyBuffer>()  // srow
-                                  .Arg<ffi::AnyBuffer>()  // sact
-                                  .Arg<ffi::AnyBuffer>()  // act
+                                  .Arg<ffi::AnyBuffer>()  // act0
                                   .Arg<ffi::AnyBuffer>()  // status
                                   .Attr<int64_t>("nb")
+                                  .Attr<int64_t>("slots")
+                                  .Attr<bool>("warm")
                                   .Attr<double>("dep_tol")
                                   .Attr<int64_t>("max_iter")
                                   .Attr<int64_t>("refine_steps")
                                   .Ret<ffi::AnyBuffer>()  // z
                                   .Ret<ffi::AnyBuffer>()  // lam
-                                  .Ret<ffi::AnyBuffer>()  // M
-                                  .Ret<ffi::AnyBuffer>()  // N
                                   .Ret<ffi::AnyBuffer>()  // srow
-                                  .Ret<ffi::AnyBuffer>()  // sact
                                   .Ret<ffi::AnyBuffer>()  // act
                                   .Ret<ffi::AnyBuffer>()  // it
                                   .Ret<ffi::AnyBuffer>());  // status

@@ -1,11 +1,14 @@
-"""The native backend of `qp`: its Goldfarb–Idnani loop in C++ behind the XLA FFI.
+"""The native backend of `qp`: its Goldfarb–Idnani solve in C++ behind the XLA FFI.
 
-`qp_native.cc` is `qp._iterate` (the add/drop steps, then the refinement) for a whole
-batch in one custom call: under `jax.vmap` the call receives the batch (`vmap_method=
-"broadcast_all"`) and runs each instance for exactly the steps it needs, where the JAX
-backend's lanes (`qp._iterate_many`) come close to that at the cost of gathers and
-scatters. Everything around the loop stays in JAX and is shared by both backends: the
-scaling, the warm start, the sanitising of bad input, the back-transform and the
+`qp_native.cc` is `qp._warm_state` (or `qp._cold_state`), then `qp._iterate` (the
+add/drop steps, then the refinement) for a whole batch in one custom call: under
+`jax.vmap` the call receives the batch (`vmap_method="broadcast_all"`) and runs each
+instance for exactly the steps it needs, where the JAX backend's lanes
+(`qp._iterate_many`) come close to that at the cost of gathers and scatters. The warm
+start factorises only the working set's rows, where batched JAX factorises every
+instance's whole (K, K) system (at batch 512 that was more than a quarter of the
+kinematic closed loop's time). Everything around the solve stays in JAX and is shared
+by both backends: the scaling, the sanitising of bad input, the back-transform and the
 implicit gradient (`qp._solve_bwd` reads only the solution). So the backends agree to
 rounding and the gradient needs nothing from C++.
 
@@ -26,7 +29,7 @@ import jax
 import jax.numpy as jnp
 import numpy as np
 
-TARGET = "jaxwbc_qp_iterate"
+TARGET = "jaxwbc_qp_solve"
 _STEM = "_qp_native"
 
 
@@ -46,7 +49,7 @@ def _load() -> tuple[bool, str]:
         return False, "the native QP library was not built (pip install . builds it with g++)"
     try:
         library = ctypes.CDLL(str(path))
-        handler = jax.ffi.pycapsule(library.JaxwbcQpIterate)
+        handler = jax.ffi.pycapsule(library.JaxwbcQpSolve)
         jax.ffi.register_ffi_target(TARGET, handler, platform="cpu")
     except (OSError, AttributeError) as error:  # a broken or foreign build
         return False, f"the native QP library {path.name} did not load: {error}"
@@ -63,23 +66,27 @@ def unavailable_reason() -> str:
     return _load()[1]
 
 
-def iterate(rows, z0, st0, nb: int, dep_tol: float, max_iter: int, refine_steps: int):
-    """`qp._iterate(rows, z0, nb, options, st0)` in C++: the state after the loop and
-    the refinement (a `qp._State`; `p`, `p_sgn` and `y_p` are the loop's start values,
-    which nothing reads after it)."""
+def solve(rows, z0, cold, act0, status, nb: int, dep_tol: float, max_iter: int, refine_steps: int):
+    """`qp._iterate(rows, z0, nb, options, st0)` in C++, st0 being `qp._warm_state` from
+    the active set `act0` (or `cold`, the cold state, where `act0` is None): the state
+    after the loop and the refinement (a `qp._State`; `M`, `N`, `sact`, `p`, `p_sgn` and
+    `y_p` are `cold`'s, which nothing reads after the solve). `status`: the status to
+    start from (`qp._RUNNING`, or where no iteration is to run the one to return)."""
     if not available():
         raise RuntimeError(unavailable_reason())
     dtype = z0.dtype
     packed_rows = jnp.stack(
         [rows.lo, rows.hi, rows.norm, rows.thr_lo, rows.thr_hi, rows.fixed.astype(dtype)], axis=-1
     )
-    state_in = (st0.z, st0.lam, st0.M, st0.N, st0.srow, st0.sact, st0.act)
-    shapes = [jax.ShapeDtypeStruct(a.shape, a.dtype) for a in state_in]
-    shapes += [jax.ShapeDtypeStruct(st0.status.shape, jnp.int32)] * 2  # it, status
+    warm = act0 is not None
+    act0 = (act0 if warm else cold.act).astype(jnp.int32)
+    outputs = (cold.z, cold.lam, cold.srow, cold.act, cold.it, cold.status)
+    shapes = [jax.ShapeDtypeStruct(a.shape, a.dtype) for a in outputs]
     call = jax.ffi.ffi_call(TARGET, shapes, vmap_method="broadcast_all")
-    z, lam, M, N, srow, sact, act, it, status = call(
-        rows.C, packed_rows, z0, *state_in, st0.status.astype(jnp.int32),
-        nb=np.int64(nb), dep_tol=np.float64(dep_tol), max_iter=np.int64(max_iter),
+    z, lam, srow, act, it, status = call(
+        rows.C, packed_rows, z0, act0, status.astype(jnp.int32),
+        nb=np.int64(nb), slots=np.int64(cold.M.shape[-1]), warm=warm,
+        dep_tol=np.float64(dep_tol), max_iter=np.int64(max_iter),
         refine_steps=np.int64(refine_steps),
     )  # fmt: skip
-    return st0._replace(z=z, lam=lam, M=M, N=N, srow=srow, sact=sact, act=act, it=it, status=status)
+    return cold._replace(z=z, lam=lam, srow=srow, act=act, it=it, status=status)
