@@ -24,9 +24,11 @@ def _ffi_include_dir() -> str:
 
 # Reassociation lets GCC vectorise the small dot products (the order of a sum changes
 # its last bits only); infinities and NaN keep their meaning (no -ffinite-math-only):
-# the bounds use them.
+# the bounds use them. -fno-wrapv undoes the -fwrapv of Python's own CFLAGS, which
+# setuptools puts first: with signed overflow defined, GCC could not strength-reduce or
+# vectorise the loops over `s * K + r` (the batched solve 1.3-1.4x slower).
 COMPILE_ARGS = ["-O3", "-std=c++17", "-fno-math-errno", "-fassociative-math", "-fno-signed-zeros",
-                "-fno-trapping-math", "-funroll-loops"]  # fmt: skip
+                "-fno-trapping-math", "-funroll-loops", "-fno-wrapv"]  # fmt: skip
 
 
 class OptionalBuildExt(build_ext):
