@@ -175,6 +175,7 @@ def test_batched_warm_starts_agree_accepted_or_rejected():
             "another's": jax.tree.map(lambda a: jnp.roll(a, 1, axis=0), first),
             "random": _warm_from(first, sides(first.active.shape), sides(first.active_box.shape)),
         }
+        cold = jax.tree.map(np.asarray, _batched("jax", options)(*perturbed))
         accepted = {}
         for start_name, start in starts.items():
             out = [jax.tree.map(np.asarray, _warm_batched(b, options)(*perturbed, start))
@@ -187,7 +188,6 @@ def test_batched_warm_starts_agree_accepted_or_rejected():
             assert solved.mean() >= 0.9, label
             tol = np.maximum(1e-9, np.broadcast_to(floor, solved.shape))[solved]
             assert np.all(_relative(native.x[solved], ref.x[solved]) <= tol), label
-            cold = jax.tree.map(np.asarray, _batched("jax", options)(*perturbed))
             accepted[start_name] = np.mean(ref.iterations < cold.iterations)
         # each kind of start exercised: some warm starts taken, some refused
         assert accepted["own"] >= 0.25, (name, accepted)

@@ -23,7 +23,6 @@
 #include <condition_variable>
 #include <cmath>
 #include <cstdint>
-#include <cstring>
 #include <limits>
 #include <memory>
 #include <mutex>
@@ -75,11 +74,11 @@ struct Work {
   std::vector<int32_t> srow_old;
   std::vector<T> M, N, G, L, L_inv;  // the state's inverse and slots' rows; the warm start's
   std::vector<int32_t> sact;
-  std::vector<int> occupied_slots, refine_slots;
+  std::vector<int> slots;  // the occupied slots' indices (filled by refine and warm_start)
   Work(int m, int n, int nb, int K, bool slotted) {
     int R = m + nb, E = K + nb;
     M.resize(K * K), G.resize(K * K), L.resize(K * K), L_inv.resize(K * K);
-    N.resize(slotted ? K * n : 0), sact.resize(slotted ? E : 0), occupied_slots.resize(K), refine_slots.resize(K);
+    N.resize(slotted ? K * n : 0), sact.resize(slotted ? E : 0), slots.resize(K);
     for (auto* a : {&inv_norm, &w, &v_lo, &v_hi}) a->resize(R);
     for (auto* a : {&c_p, &n_p, &tmp, &ct_r, &d, &c_hat, &zt, &fr}) a->resize(n);
     for (auto* a : {&Nn, &ru_g, &v, &b_s, &res, &cand, &res_c}) a->resize(K);
@@ -308,7 +307,7 @@ void refine(const Problem<T>& pr, State<T>& st, int steps, Work<T>& wk) {
   // of M, and a slot whose multiplier is zero adds nothing to z. The same sums as the
   // JAX form's over every slot, without their zero terms (most working sets are empty
   // or hold a row or two).
-  int* slots = wk.refine_slots.data();
+  int* slots = wk.slots.data();
   int q = 0;
   for (int s = 0; s < K; ++s)
     if (occupied(pr, st, s)) slots[q++] = s;
@@ -419,24 +418,27 @@ bool warm_start(const Problem<T>& pr, State<T>& st, const int32_t* act0, T dep_t
     for (int j = 0; j < nb; ++j) st.sact[K + j] = st.act[m + j];
   }
   const T* N = normals(pr, st);
+  int* slots = wk.slots.data();
   int q = 0;
   for (int s = 0; s < K; ++s)
-    if (occupied(pr, st, s)) wk.occupied_slots[q++] = s;
+    if (occupied(pr, st, s)) slots[q++] = s;
   if (q < K && !(T(1) > dep_tol)) return false;  // the empty slots' unit pivots
+  T* fr = wk.fr.data();  // 1 on the free coordinates, 0 on the box-active ones
+  for (int j = 0; j < n; ++j) fr[j] = free_of(pr, st, j);
   // G = N_free N_free' on the occupied slots, then its factor L, L^-1 and M = L^-T L^-1
   T *G = wk.G.data(), *L = wk.L.data(), *L_inv = wk.L_inv.data();
   for (int a = 0; a < q; ++a)
     for (int c = 0; c < q; ++c) {
-      const T *row_a = N + wk.occupied_slots[a] * n, *row_c = N + wk.occupied_slots[c] * n;
+      const T *row_a = N + slots[a] * n, *row_c = N + slots[c] * n;
       T acc = 0;
-      for (int j = 0; j < n; ++j) acc += row_a[j] * free_of(pr, st, j) * (row_c[j] * free_of(pr, st, j));
+      for (int j = 0; j < n; ++j) acc += row_a[j] * fr[j] * (row_c[j] * fr[j]);
       G[a * q + c] = acc;
     }
   for (int j = 0; j < q; ++j) {
     T acc = 0;
     for (int k = 0; k < j; ++k) acc += L[j * q + k] * L[j * q + k];
     const T pivot = std::sqrt(G[j * q + j] - acc);
-    const int s = wk.occupied_slots[j];
+    const int s = slots[j];
     const T norm = pr.slotted ? pr.norm(st.srow[s]) : pr.norm(s);
     if (!(pivot * pivot > dep_tol * (norm * norm))) return false;  // dependent (or NaN)
     L[j * q + j] = pivot;
@@ -457,10 +459,10 @@ bool warm_start(const Problem<T>& pr, State<T>& st, const int32_t* act0, T dep_t
       T acc = 0;
       for (int k = 0; k < q; ++k) acc += L_inv[k * q + a] * L_inv[k * q + c];
       if (!std::isfinite(acc)) return false;
-      st.M[wk.occupied_slots[a] * K + wk.occupied_slots[c]] = acc;
+      st.M[slots[a] * K + slots[c]] = acc;
     }
   st.status = kRunning;
-  refine(pr, st, 2, wk);
+  refine(pr, st, 2, wk);  // fills wk.slots again, with the same slots
   for (int e = 0; e < E; ++e) {
     const int32_t side = entry_side(pr, st, e);
     if (!std::isfinite(st.lam[e])) return false;

@@ -79,7 +79,7 @@ def solve(rows, z0, cold, act0, status, nb: int, dep_tol: float, max_iter: int, 
         [rows.lo, rows.hi, rows.norm, rows.thr_lo, rows.thr_hi, rows.fixed.astype(dtype)], axis=-1
     )
     warm = act0 is not None
-    act0 = (act0 if warm else cold.act).astype(jnp.int32)
+    act0 = (act0 if warm else jnp.zeros_like(cold.act)).astype(jnp.int32)  # read if warm
     outputs = (cold.z, cold.lam, cold.srow, cold.act, cold.it, cold.status)
     shapes = [jax.ShapeDtypeStruct(a.shape, a.dtype) for a in outputs]
     call = jax.ffi.ffi_call(TARGET, shapes, vmap_method="broadcast_all")
