@@ -46,6 +46,7 @@ setup(
         Extension(
             "jaxwbc.control._qp_native",
             sources=["jaxwbc/control/qp_native.cc"],
+            depends=["jaxwbc/control/qp_native_solver.h"],
             language="c++",
             extra_compile_args=COMPILE_ARGS,
         )

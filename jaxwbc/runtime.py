@@ -20,6 +20,14 @@ allocates and frees its buffers, and with glibc's malloc that took about a quart
 its time (the exported step 1.5x faster with tcmalloc, `docs/robot.md`). An allocator
 is chosen when a process starts, so `use_tcmalloc` starts the process again with it
 preloaded (`LD_PRELOAD`), before jax has done anything.
+
+Every process also wants jaxlib's LAPACK kernels on one thread (`single_threaded_lapack`,
+which `configure` calls). jaxlib takes them from scipy's OpenBLAS, whose worker threads
+spin for a while after each call; MJX factorises its mass matrix with them every physics
+step, and on two cores the spinning took the cores from XLA's own thread pool (which
+already splits the batch): the batched MJX closed loop ran about 1.4x faster on one
+LAPACK thread (`docs/benchmarks.md`). The matrices are a few rows, so one thread loses
+nothing. numpy's own OpenBLAS (a separate library) keeps its threads.
 """
 
 from __future__ import annotations
@@ -36,7 +44,8 @@ IN_LINE_FLAGS = (f"--xla_backend_extra_options={IN_LINE_OPTION}",)
 
 
 def configure(host_device_count: int | None = None, in_line: bool = False) -> str:
-    """Add the CPU flags (and optionally a forced host device count) to XLA_FLAGS.
+    """Add the CPU flags (and optionally a forced host device count) to XLA_FLAGS, and
+    run jaxlib's LAPACK kernels on one thread (`single_threaded_lapack`).
 
     Args:
         host_device_count: number of XLA CPU devices to create, or None to leave the
@@ -58,7 +67,36 @@ def configure(host_device_count: int | None = None, in_line: bool = False) -> st
         )
     existing = os.environ.get("XLA_FLAGS", "")
     os.environ["XLA_FLAGS"] = xla_flags(existing, host_device_count, in_line)
+    single_threaded_lapack()
     return os.environ["XLA_FLAGS"]
+
+
+def _lapack_symbol(*names: str):
+    """The first of `names` that the LAPACK jaxlib calls (scipy's) exports, or None."""
+    try:
+        from scipy.linalg import cython_lapack  # what jaxlib's LAPACK kernels call
+
+        library = ctypes.CDLL(cython_lapack.__file__)  # its symbols and its libraries'
+    except (ImportError, OSError):
+        return None
+    return next((f for f in (getattr(library, n, None) for n in names) if f is not None), None)
+
+
+def single_threaded_lapack() -> bool:
+    """Run the LAPACK that jaxlib calls (scipy's) on one thread; any time, any number of
+    times. Returns False where that LAPACK is not an OpenBLAS (MKL, Accelerate: left as
+    they are)."""
+    setter = _lapack_symbol("scipy_openblas_set_num_threads", "openblas_set_num_threads")
+    if setter is None:
+        return False
+    setter(ctypes.c_int(1))
+    return True
+
+
+def lapack_threads() -> int | None:
+    """The thread count of the OpenBLAS behind jaxlib's LAPACK (None: not an OpenBLAS)."""
+    getter = _lapack_symbol("scipy_openblas_get_num_threads", "openblas_get_num_threads")
+    return None if getter is None else int(getter())
 
 
 def xla_flags(existing: str = "", host_device_count: int | None = None, in_line=False) -> str:

@@ -33,13 +33,14 @@ DENSE_OPTIONS = qp.Options(max_iter=300)
 
 
 @functools.cache
-def _batched(backend: str, options=qp.Options()):  # noqa: B008 (frozen)
+def _batched(backend: str, options=qp.Options(), isa=""):  # noqa: B008 (frozen)
+    # `isa`: the value of `qp_native.ISA_VARIABLE` the solve is traced under (a new jit)
     return jax.jit(jax.vmap(functools.partial(qp.solve, options=options, backend=backend)))
 
 
-def _both(data, options=qp.Options(), dtype=jnp.float64):  # noqa: B008
+def _both(data, options=qp.Options(), dtype=jnp.float64, isa=""):  # noqa: B008
     args = [jnp.asarray(v, dtype) for v in data]
-    return [jax.tree.map(np.asarray, _batched(b, options)(*args)) for b in ("jax", "native")]
+    return [jax.tree.map(np.asarray, _batched(b, options, isa)(*args)) for b in ("jax", "native")]
 
 
 def _relative(a, b):
@@ -89,6 +90,28 @@ def test_dense_ik_sized_qps_agree_up_to_the_float64_floor():
         ok = data.cond <= 1e8
         assert rel[ok].max() <= 1e-9, rel[ok].max()
         assert np.all(rel <= np.maximum(1e-9, 20.0 * data.floor))
+
+
+def test_the_portable_and_the_avx2_builds_both_agree(monkeypatch):
+    # The suite's other tests run the build this CPU gets (AVX2 + FMA on most x86-64);
+    # the portable one, which a CPU without them runs, is checked here on the same sets.
+    controller = testing.controller_qps(32, 128, n_cbf=8)
+    dense = testing.dense_qps(9, 24, *testing.DENSE_SIZES[1])
+    for isa in ("portable", "best"):
+        monkeypatch.setenv(qp_native.ISA_VARIABLE, isa)
+        assert qp_native.portable_isa() == (isa == "portable")
+        ref, native = _both(controller[:7], isa=isa)
+        np.testing.assert_array_equal(native.status, ref.status)
+        np.testing.assert_array_equal(native.iterations, ref.iterations)
+        assert _relative(native.x, ref.x).max() <= 1e-9, isa
+        ref, native = _both(dense[:5], DENSE_OPTIONS, isa=isa)
+        np.testing.assert_array_equal(native.status, ref.status)
+        rel = _relative(native.x, ref.x)
+        assert rel[dense.cond <= 1e8].max() <= 1e-9, isa
+        assert np.all(rel <= np.maximum(1e-9, 20.0 * dense.floor)), isa
+    monkeypatch.setenv(qp_native.ISA_VARIABLE, "avx512")
+    with pytest.raises(ConfigError, match=f"{qp_native.ISA_VARIABLE}.*avx512.*portable"):
+        qp_native.portable_isa()
 
 
 def test_infeasible_non_finite_and_iteration_limit_agree():

@@ -68,3 +68,29 @@ def test_where_tcmalloc_is_missing_or_did_not_load_the_process_goes_on_and_says_
     runtime.use_tcmalloc()
     assert "JAXWBC_TCMALLOC_RESTARTED" not in os.environ  # its own children may restart
     assert "not preloaded" in runtime.allocator()
+
+
+@pytest.mark.skipif(runtime.lapack_threads() is None, reason="jaxlib's LAPACK here is not OpenBLAS")
+def test_configure_runs_jaxlibs_lapack_on_one_thread():
+    # In a fresh process: scipy's OpenBLAS (which jaxlib's LAPACK kernels call) on one
+    # thread after `configure`, and a factorisation by jax still agrees with numpy's.
+    code = textwrap.dedent("""
+        import numpy as np
+        from jaxwbc import runtime
+        before = runtime.lapack_threads()
+        runtime.configure()
+        import jax, jax.numpy as jnp
+        jax.config.update("jax_enable_x64", True)
+        a = np.random.default_rng(0).standard_normal((40, 40)); a = a @ a.T + 40 * np.eye(40)
+        error = float(np.abs(np.asarray(jnp.linalg.cholesky(a)) - np.linalg.cholesky(a)).max())
+        print(before, runtime.lapack_threads(), error)
+    """)
+    ours = ("OPENBLAS_NUM_THREADS", "OMP_NUM_THREADS")  # OpenBLAS's own choice, not ours
+    env = {k: v for k, v in os.environ.items() if k not in ours}
+    done = subprocess.run([sys.executable, "-c", code], capture_output=True, text=True,
+                          timeout=120, env=env)  # fmt: skip
+    assert done.returncode == 0, done.stderr[-2000:]
+    before, after, error = done.stdout.split()
+    assert int(before) >= 1  # OpenBLAS's own choice (the machine's cores)
+    assert int(after) == 1
+    assert float(error) <= 1e-12

@@ -23,14 +23,21 @@ from __future__ import annotations
 import ctypes
 import functools
 import importlib.machinery
+import os
 import pathlib
 
 import jax
 import jax.numpy as jnp
 import numpy as np
 
+from jaxwbc.errors import ConfigError
+
 TARGET = "jaxwbc_qp_solve"
 _STEM = "_qp_native"
+ISA_VARIABLE = "JAXWBC_QP_NATIVE_ISA"
+"""Set to "portable" for the solver's build that runs on any x86-64 (otherwise its AVX2 +
+FMA build where the CPU has them, whose last bits differ: FMA rounds once, not twice).
+Read when a solve is traced."""
 
 
 def _library_path() -> pathlib.Path | None:
@@ -66,6 +73,14 @@ def unavailable_reason() -> str:
     return _load()[1]
 
 
+def portable_isa() -> bool:
+    """Whether solves traced now use the portable build (`ISA_VARIABLE`)."""
+    value = os.environ.get(ISA_VARIABLE, "")
+    if value not in ("", "portable", "best"):
+        raise ConfigError(ISA_VARIABLE, value, "'portable', 'best' or unset")
+    return value == "portable"
+
+
 def solve(rows, z0, cold, act0, status, nb: int, dep_tol: float, max_iter: int, refine_steps: int):
     """`qp._iterate(rows, z0, nb, options, st0)` in C++, st0 being `qp._warm_state` from
     the active set `act0` (or `cold`, the cold state, where `act0` is None): the state
@@ -76,7 +91,7 @@ def solve(rows, z0, cold, act0, status, nb: int, dep_tol: float, max_iter: int, 
         raise RuntimeError(unavailable_reason())
     dtype = z0.dtype
     packed_rows = jnp.stack(
-        [rows.lo, rows.hi, rows.norm, rows.thr_lo, rows.thr_hi, rows.fixed.astype(dtype)], axis=-1
+        [rows.lo, rows.hi, rows.norm, rows.thr_lo, rows.thr_hi, rows.fixed.astype(dtype)], axis=-2
     )
     warm = act0 is not None
     act0 = (act0 if warm else jnp.zeros_like(cold.act)).astype(jnp.int32)  # read if warm
@@ -87,6 +102,6 @@ def solve(rows, z0, cold, act0, status, nb: int, dep_tol: float, max_iter: int, 
         rows.C, packed_rows, z0, act0, status.astype(jnp.int32),
         nb=np.int64(nb), slots=np.int64(cold.M.shape[-1]), warm=warm,
         dep_tol=np.float64(dep_tol), max_iter=np.int64(max_iter),
-        refine_steps=np.int64(refine_steps),
+        refine_steps=np.int64(refine_steps), portable_isa=portable_isa(),
     )  # fmt: skip
     return cold._replace(z=z, lam=lam, srow=srow, act=act, it=it, status=status)

@@ -66,6 +66,7 @@ def connect(address: str):
 def _chunk_task(compute, spec, index: int, x64: bool):
     """The body of one Ray task (runs in a worker process)."""
     jax.config.update("jax_enable_x64", x64)
+    runtime.single_threaded_lapack()  # the worker's XLA_FLAGS came with its runtime_env
     started = time.perf_counter()
     devices = jax.devices()
     columns = compute(spec, index, devices)
