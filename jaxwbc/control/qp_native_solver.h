@@ -57,6 +57,29 @@ void violations(int R, const T* __restrict lo, const T* __restrict hi,
   }
 }
 
+// C z four rows at a time: four independent sums in flight, where one row's sum is a
+// chain of dependent additions (a dense QP's largest product, every step).
+template <typename T>
+void rows_times(int m, int n, const T* __restrict C, const T* __restrict z, T* __restrict w) {
+  int i = 0;
+  for (; i + 4 <= m; i += 4) {
+    const T *c0 = C + i * n, *c1 = c0 + n, *c2 = c1 + n, *c3 = c2 + n;
+    T a0 = 0, a1 = 0, a2 = 0, a3 = 0;
+    for (int j = 0; j < n; ++j) {
+      a0 += c0[j] * z[j];
+      a1 += c1[j] * z[j];
+      a2 += c2[j] * z[j];
+      a3 += c3[j] * z[j];
+    }
+    w[i] = a0, w[i + 1] = a1, w[i + 2] = a2, w[i + 3] = a3;
+  }
+  for (; i < m; ++i) {
+    T acc = 0;
+    for (int j = 0; j < n; ++j) acc += C[i * n + j] * z[j];
+    w[i] = acc;
+  }
+}
+
 // One add or one drop (`qp._step` for a live instance).
 template <typename T>
 void step(const Problem<T>& pr, State<T>& st, T dep_tol, Work<T>& wk) {
@@ -64,11 +87,7 @@ void step(const Problem<T>& pr, State<T>& st, T dep_tol, Work<T>& wk) {
   const T inf = std::numeric_limits<T>::infinity();
   const T* N = normals(pr, st);
 
-  for (int i = 0; i < m; ++i) {
-    T acc = 0;
-    for (int j = 0; j < n; ++j) acc += pr.C[i * n + j] * st.z[j];
-    wk.w[i] = acc;
-  }
+  rows_times(m, n, pr.C, st.z, wk.w.data());
   for (int j = 0; j < nb; ++j) wk.w[m + j] = st.z[j];
   violations(R, pr.field(0), pr.field(1), pr.field(3), pr.field(4), wk.w.data(),
              wk.inv_norm.data(), st.act, wk.v_lo.data(), wk.v_hi.data(), wk.viol.data());
