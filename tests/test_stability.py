@@ -324,13 +324,21 @@ def test_with_the_load_compensation_a_push_grows_into_an_oscillation(preset):
     """The reference for the test above, and the reason `paper_twist` goes without the
     compensation: the commanded motion it adds back is not the motion the servos make
     within the period. `paper` keeps it (it cannot stand still without) and so cannot
-    take a push on this plant."""
+    take a push on this plant.
+
+    Both grow past 100x the threshold within 0.42 s, with either build of the native QP.
+    With `paper_twist` the tank is driven below its floor at 0.35 s (energy it never
+    held). With `paper`, whether the tank's floor is crossed as well depends on the last
+    bits of the solve: the portable build's rounding crossed it at 1.71 s, the AVX2 +
+    FMA build's had not by 4 s (tank minimum 0.96 J against the 0.5 J floor). So
+    that claim is asserted where it does not hang on rounding."""
     from jaxwbc.control.oscillation import DETECTION_THRESHOLD
 
     params = getattr(jaxwbc.Params, preset)(load_compensation=True)
     _, tanks, indices = _at_rest(params, seconds=3.0, push=[15.0, 0.0, 0.0])
     assert indices.max() > 100 * DETECTION_THRESHOLD
-    assert tanks.min() < float(params.tank.energy_min)  # energy the tank never held
+    if preset == "paper_twist":
+        assert tanks.min() < float(params.tank.energy_min)  # energy the tank never held
 
 
 # --- the stress scenario and the benefit -----------------------------------------------

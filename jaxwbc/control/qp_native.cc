@@ -168,9 +168,9 @@ ffi::Error run(ffi::ThreadPool pool, ffi::AnyBuffer C, ffi::AnyBuffer rows, ffi:
   // taken (and so is running): no wait on a task the pool has not started, so two
   // calls sharing the pool (sharded devices) cannot deadlock. A task that starts after
   // the last chunk was taken touches nothing but the shared counters.
-  // Chunks of up to 64 instances, at least 8 per thread: instances differ in their step
-  // counts (a dense QP's from a few to hundreds), and in fewer, larger chunks one thread
-  // was left with the long ones (dense QPs at batch 128 1.16x slower in 64s than in 8s).
+  // Chunks of up to 64 instances, at least 8 chunks per thread: instances differ in their
+  // step counts (a dense QP's from a few to hundreds), and in fewer, larger chunks one
+  // thread was left with the long ones (dense QPs at batch 128 1.16x slower in 64s than 8s).
   const int64_t threads = std::max<int64_t>(1, pool.num_threads());
   const int64_t chunk = std::clamp<int64_t>(batch / (8 * threads), 1, 64);
   const int64_t chunks = (batch + chunk - 1) / chunk;
