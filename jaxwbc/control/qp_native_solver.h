@@ -20,6 +20,15 @@ bool occupied(const Problem<T>& pr, const State<T>& st, int s) {
   return pr.slotted ? st.srow[s] >= 0 : st.act[s] != 0;
 }
 
+// The occupied slots' indices into `slots`, in order; returns their count.
+template <typename T>
+int occupied_slots(const Problem<T>& pr, const State<T>& st, int* slots) {
+  int q = 0;
+  for (int s = 0; s < pr.K; ++s)
+    if (occupied(pr, st, s)) slots[q++] = s;
+  return q;
+}
+
 template <typename T>
 int32_t entry_side(const Problem<T>& pr, const State<T>& st, int e) {
   return pr.slotted ? st.sact[e] : st.act[e];
@@ -73,11 +82,7 @@ void rows_times(int m, int n, const T* __restrict C, const T* __restrict z, T* _
     }
     w[i] = a0, w[i + 1] = a1, w[i + 2] = a2, w[i + 3] = a3;
   }
-  for (; i < m; ++i) {
-    T acc = 0;
-    for (int j = 0; j < n; ++j) acc += C[i * n + j] * z[j];
-    w[i] = acc;
-  }
+  for (; i < m; ++i) w[i] = dot(C + i * n, z, n);
 }
 
 // One add or one drop (`qp._step` for a live instance).
@@ -118,17 +123,12 @@ void step(const Problem<T>& pr, State<T>& st, T dep_tol, Work<T>& wk) {
   // gather. The same sums as the JAX form's without the rows whose terms are zero: per
   // step O(q n + q K) for q occupied slots, not O(K n + K^2).
   int* slots = wk.slots.data();
-  int q = 0;
-  for (int s = 0; s < K; ++s)
-    if (occupied(pr, st, s)) slots[q++] = s;
+  int q = occupied_slots(pr, st, slots);
   for (int j = 0; j < n; ++j) wk.tmp[j] = wk.n_p[j] * fr[j];
   std::fill(wk.Nn.begin(), wk.Nn.end(), T(0));
   std::fill(wk.v.begin(), wk.v.end(), T(0));
   for (int a = 0; a < q; ++a) {
-    const T* row = N + slots[a] * n;
-    T acc = 0;
-    for (int j = 0; j < n; ++j) acc += row[j] * wk.tmp[j];
-    wk.Nn[slots[a]] = acc;
+    wk.Nn[slots[a]] = dot(N + slots[a] * n, wk.tmp.data(), n);
   }
   std::fill(wk.ru_g.begin(), wk.ru_g.end(), T(0));
   for (int a = 0; a < q; ++a) wk.ru_g[slots[a]] = dot(st.M + slots[a] * K, wk.Nn.data(), K);
@@ -141,10 +141,7 @@ void step(const Problem<T>& pr, State<T>& st, T dep_tol, Work<T>& wk) {
   }
   for (int j = 0; j < n; ++j) wk.tmp[j] *= fr[j];
   for (int a = 0; a < q; ++a) {
-    const T* row = N + slots[a] * n;
-    T acc = 0;
-    for (int j = 0; j < n; ++j) acc += row[j] * wk.tmp[j];
-    wk.v[slots[a]] = wk.Nn[slots[a]] - acc;
+    wk.v[slots[a]] = wk.Nn[slots[a]] - dot(N + slots[a] * n, wk.tmp.data(), n);
   }
   for (int a = 0; a < q; ++a) wk.ru_g[slots[a]] += dot(st.M + slots[a] * K, wk.v.data(), K);
   std::fill(wk.ct_r.begin(), wk.ct_r.end(), T(0));
@@ -164,12 +161,7 @@ void step(const Problem<T>& pr, State<T>& st, T dep_tol, Work<T>& wk) {
   const bool any_empty = q < K;
   bool independent = s_dd > dep_tol * pr.norm(p) * pr.norm(p);
   if (pr.slotted) independent = independent && (any_empty || p >= m);
-  T slack = -b_p;
-  {
-    T acc = 0;
-    for (int j = 0; j < n; ++j) acc += wk.n_p[j] * st.z[j];
-    slack += acc;
-  }
+  const T slack = -b_p + dot(wk.n_p.data(), st.z, n);
   const T t2 = independent ? -slack / s_dd : inf;
   int k = 0;
   T t1 = inf;
@@ -288,9 +280,7 @@ void refine(const Problem<T>& pr, State<T>& st, int steps, Work<T>& wk) {
   // JAX form's over every slot, without their zero terms (most working sets are empty
   // or hold a row or two).
   int* slots = wk.slots.data();
-  int q = 0;
-  for (int s = 0; s < K; ++s)
-    if (occupied(pr, st, s)) slots[q++] = s;
+  int q = occupied_slots(pr, st, slots);
   auto primal = [&](const T* lam, std::vector<T>& z) {
     for (int j = 0; j < n; ++j) z[j] = pr.z0[j];
     for (int s = 0; s < K; ++s)
@@ -304,9 +294,7 @@ void refine(const Problem<T>& pr, State<T>& st, int steps, Work<T>& wk) {
     std::fill(res.begin(), res.begin() + K, T(0));
     for (int a = 0; a < q; ++a) {
       const int s = slots[a];
-      T acc = 0;
-      for (int j = 0; j < n; ++j) acc += N[s * n + j] * wk.zt[j];
-      res[s] = wk.b_s[s] - acc;
+      res[s] = wk.b_s[s] - dot(N + s * n, wk.zt.data(), n);
     }
   };
   const T eps = std::numeric_limits<T>::epsilon();
@@ -337,13 +325,12 @@ void refine(const Problem<T>& pr, State<T>& st, int steps, Work<T>& wk) {
       if (st.lam[s] != T(0)) acc += st.lam[s] * N[s * n + j];
     st.lam[K + j] = st.act[m + j] != 0 ? st.z[j] - pr.z0[j] - acc : T(0);
   }
+  T* w = wk.w.data();
+  rows_times(m, n, pr.C, st.z, w);
+  for (int j = 0; j < nb; ++j) w[m + j] = st.z[j];
   bool off = false;
-  for (int i = 0; i < R; ++i) {
-    T w = i < m ? T(0) : st.z[i - m];
-    if (i < m)
-      for (int j = 0; j < n; ++j) w += pr.C[i * n + j] * st.z[j];
-    off |= (pr.lo(i) - w > T(1000) * pr.thr_lo(i)) || (w - pr.hi(i) > T(1000) * pr.thr_hi(i));
-  }
+  for (int i = 0; i < R; ++i)
+    off |= (pr.lo(i) - w[i] > T(1000) * pr.thr_lo(i)) || (w[i] - pr.hi(i) > T(1000) * pr.thr_hi(i));
   if (st.status == kSolved && off) st.status = kInaccurate;
 }
 
@@ -399,9 +386,7 @@ bool warm_start(const Problem<T>& pr, State<T>& st, const int32_t* act0, T dep_t
   }
   const T* N = normals(pr, st);
   int* slots = wk.slots.data();
-  int q = 0;
-  for (int s = 0; s < K; ++s)
-    if (occupied(pr, st, s)) slots[q++] = s;
+  int q = occupied_slots(pr, st, slots);
   if (q < K && !(T(1) > dep_tol)) return false;  // the empty slots' unit pivots
   T* fr = wk.fr.data();  // 1 on the free coordinates, 0 on the box-active ones
   for (int j = 0; j < n; ++j) fr[j] = free_of(pr, st, j);
