@@ -15,7 +15,7 @@ ROOT = pathlib.Path(__file__).resolve().parents[1]
 # The modules whose docstrings carry `>>>` examples (the test below fails if one is
 # added elsewhere and not listed here).
 DOCTESTED = ("jaxwbc.control.controller", "jaxwbc.control.live", "jaxwbc.control.qp",
-             "jaxwbc.sim.loop", "jaxwbc.sim.batch")  # fmt: skip
+             "jaxwbc.sim.loop", "jaxwbc.sim.batch", "jaxwbc.sim.fusion")  # fmt: skip
 
 
 def test_every_module_with_examples_is_doctested():

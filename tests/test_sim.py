@@ -6,6 +6,8 @@ and the corridor run (the one long rollout) done once in a module fixture.
 
 from __future__ import annotations
 
+import dataclasses
+import re
 from pathlib import Path
 
 import jax
@@ -347,6 +349,32 @@ def test_kinematic_and_mjx_plants_agree_on_the_tool_trajectory(mjx_plant):
     assert float(jnp.linalg.norm(tool_kin[-1] - tool_kin[0])) > 0.5  # it did move
     np.testing.assert_allclose(tool_mjx, tool_kin, atol=1e-2)
     np.testing.assert_allclose(end_mjx, end_kin, atol=5e-2)
+
+
+def test_mjx_physics_made_fusion_friendly_equals_mjxs_own_and_calls_no_lapack(mjx_plant):
+    """The default plant runs MJX's step under `fusion_friendly`; MJX's own step (its
+    LAPACK Cholesky and triangular solves, its dots) is the reference. 2 s of varying
+    commands and hand force: positions to 1e-10 m, the F/T reading to 1e-7 N (N m)."""
+    dt, n = 0.002, 1000  # the shapes of the tests beside it: the default plant's compile is shared
+    commands = _varying_commands(n, dt)
+    t = jnp.arange(n, dtype=jnp.float64) * dt
+    forces = _ramp(n, dt)[:, None] * jnp.stack([8.0 + 0 * t, -4.0 * jnp.sin(t), 3.0 + 0 * t], 1)
+    assert mjx_plant.fusion_friendly
+    lapack = dataclasses.replace(mjx_plant, fusion_friendly=False)
+    ours, reference = (_replay_jit(p, commands, forces, dt) for p in (mjx_plant, lapack))
+    assert float(jnp.linalg.norm(reference[0][-1] - reference[0][0])) > 0.1  # it moved
+    np.testing.assert_allclose(ours[0], reference[0], rtol=0, atol=1e-10)
+    np.testing.assert_allclose(ours[1], reference[1], rtol=0, atol=1e-10)
+    np.testing.assert_allclose(ours[2], reference[2], rtol=0, atol=1e-7)
+    state = mjx_plant.init(jnp.zeros(3), ROBOT.q_home)
+    command = Command(wheel_speeds=commands[0, :2], joint_speeds=commands[0, 2:])
+
+    def calls(plant):
+        jaxpr = jax.make_jaxpr(lambda s: plant.step(s, command, forces[0], dt))(state)
+        return set(re.findall(r"= (cholesky|triangular_solve|dot_general)\b", str(jaxpr)))
+
+    assert calls(lapack) == {"cholesky", "triangular_solve", "dot_general"}
+    assert calls(mjx_plant) == set()
 
 
 @pytest.mark.parametrize("motion", [0.0, 1.0], ids=["static", "slow"])

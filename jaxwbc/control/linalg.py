@@ -13,6 +13,9 @@ compiled step into separate kernels, which keeps XLA:CPU from running the whole 
 in-line as one (`jaxwbc.runtime`'s in-line option). For the QP's working sets (at most
 the number of variables, 14 for the controller) the unrolled loops are a few hundred
 fused operations.
+
+`jaxwbc.sim.fusion.fusion_friendly` applies the same to code that is not ours (MJX's
+physics step), with these forms.
 """
 
 from __future__ import annotations

@@ -14,6 +14,12 @@ of mass). It belongs to the state before the last physics step (as `mj_step` lea
 it), i.e. one 2 ms step of sensor delay, and includes the plank's inertial forces, as a
 real F/T sensor does. It implements `jaxwbc.sim.plant.Plant` with only the public
 `mujoco.mjx` API.
+
+The physics step runs under `jaxwbc.sim.fusion.fusion_friendly`: MJX's small dots,
+Cholesky factorisations and triangular solves written elementwise, and its small vectors
+computed once instead of in every kernel that reads them (the module says why; the
+closed loop about 1.5x faster on CPU). The state equals MJX's own to rounding
+(tests/test_sim.py); `fusion_friendly=False` runs MJX's step as it is.
 """
 
 from __future__ import annotations
@@ -28,6 +34,7 @@ from mujoco import mjx
 from jaxwbc.control import kinematics
 from jaxwbc.control.pytree import static_field
 from jaxwbc.control.robot import N_JOINTS, N_WHEELS, Robot
+from jaxwbc.sim.fusion import fusion_friendly
 from jaxwbc.sim.plant import Sense
 
 GRAVITY = 9.81
@@ -56,6 +63,7 @@ class MjxPlant:
         plank_com_tool: (3,) m, the plank's centre of mass in the tool frame.
         plank_body, tool_site, end_site, force_adr, torque_adr: static model indices.
         timestep: static physics step, s.
+        fusion_friendly: static; run the physics step under `fusion_friendly`.
     """
 
     model: object
@@ -68,9 +76,12 @@ class MjxPlant:
     force_adr: int = static_field(0)
     torque_adr: int = static_field(0)
     timestep: float = static_field(0.002)
+    fusion_friendly: bool = static_field(True)
 
     @classmethod
-    def create(cls, robot: Robot | None = None, mj_model=None) -> MjxPlant:
+    def create(
+        cls, robot: Robot | None = None, mj_model=None, fusion_friendly: bool = True
+    ) -> MjxPlant:
         """The plant of `mj_model` (default: the shipped model) in MJX."""
         import mujoco
 
@@ -94,6 +105,7 @@ class MjxPlant:
             force_adr=int(mj_model.sensor_adr[force]),
             torque_adr=int(mj_model.sensor_adr[torque]),
             timestep=float(mj_model.opt.timestep),
+            fusion_friendly=bool(fusion_friendly),
         )
 
     def init(self, base_pose, q_arm) -> MjxState:
@@ -186,6 +198,11 @@ class MjxPlant:
         return state
 
     def _physics_step(self, data, ctrl, force):
+        if self.fusion_friendly:
+            return fusion_friendly(self._mjx_step)(data, ctrl, force)
+        return self._mjx_step(data, ctrl, force)
+
+    def _mjx_step(self, data, ctrl, force):
         """forward, sensor_acc (MJX skips it without constraint rows), implicitfast."""
         # positions from the last forward: the state the force was computed for
         xfrc = data.xfrc_applied.at[self.plank_body].set(
