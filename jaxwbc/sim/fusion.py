@@ -15,8 +15,8 @@ one core, 8.9 us per environment and step as MJX writes it:
   kernels of 1536 numbers took 50-90 us. An `optimization_barrier` on each concatenate's
   result makes XLA compute it once and store it.
 
-Both together: 5.4 us instead of 8.9, and the closed loop on the MJX plant ran about
-1.5x faster (docs/benchmarks.md). The result equals f's to rounding (tests/test_fusion.py
+Both together: 5.4 us instead of 8.9, and the closed loop on the MJX plant ran
+1.35-1.5x faster (docs/benchmarks.md). The result equals f's to rounding (tests/test_fusion.py
 against f itself, tests/test_sim.py on the plant).
 """
 
