@@ -806,7 +806,11 @@ def _forward(P, q, A, l, u, lb, ub, row_state0, options: Options, backend: str) 
         bad = bad | ~jnp.all(jnp.isfinite(L))
         L = jnp.where(bad, jnp.eye(n, dtype=dtype), L)
         A_ext = jnp.concatenate([A, jnp.eye(n, dtype=dtype)]) if has_box else A
-        C = jax.scipy.linalg.solve_triangular(L, A_ext.T, lower=True).T
+        # A L^{-T} as a product with the factor's inverse: batched, jaxlib's triangular
+        # solve against the m rows loops over the instances on one thread, where XLA runs
+        # the batch's products on all of them (2-3x less set-up at n = 33, m = 108)
+        L_inv = jax.scipy.linalg.solve_triangular(L, jnp.eye(n, dtype=dtype), lower=True)
+        C = A_ext @ L_inv.T
         z0 = -jax.scipy.linalg.solve_triangular(L, q, lower=True)
         lo, hi = (jnp.concatenate([l, lb]), jnp.concatenate([u, ub])) if has_box else (l, u)
         nb = 0
