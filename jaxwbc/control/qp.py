@@ -805,12 +805,12 @@ def _forward(P, q, A, l, u, lb, ub, row_state0, options: Options, backend: str) 
         L = jnp.linalg.cholesky(Ps)
         bad = bad | ~jnp.all(jnp.isfinite(L))
         L = jnp.where(bad, jnp.eye(n, dtype=dtype), L)
-        A_ext = jnp.concatenate([A, jnp.eye(n, dtype=dtype)]) if has_box else A
         # A L^{-T} as a product with the factor's inverse: batched, jaxlib's triangular
         # solve against the m rows loops over the instances on one thread, where XLA runs
-        # the batch's products on all of them (2-3x less set-up at n = 33, m = 108)
+        # the batch's products on all of them (1.5-3x less set-up at n = 33, m = 108).
+        # The box's unit rows become L^{-T} itself.
         L_inv = jax.scipy.linalg.solve_triangular(L, jnp.eye(n, dtype=dtype), lower=True)
-        C = A_ext @ L_inv.T
+        C = jnp.concatenate([A @ L_inv.T, L_inv.T]) if has_box else A @ L_inv.T
         z0 = -jax.scipy.linalg.solve_triangular(L, q, lower=True)
         lo, hi = (jnp.concatenate([l, lb]), jnp.concatenate([u, ub])) if has_box else (l, u)
         nb = 0

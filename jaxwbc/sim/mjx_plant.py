@@ -18,7 +18,7 @@ real F/T sensor does. It implements `jaxwbc.sim.plant.Plant` with only the publi
 The physics step runs under `jaxwbc.sim.fusion.fusion_friendly`: MJX's small dots,
 Cholesky factorisations and triangular solves written elementwise, and its small vectors
 computed once instead of in every kernel that reads them (the module says why; the
-closed loop about 1.5x faster on CPU). The state equals MJX's own to rounding
+closed loop 1.35-1.5x faster on CPU). The state equals MJX's own to rounding
 (tests/test_sim.py); `fusion_friendly=False` runs MJX's step as it is.
 """
 
